@@ -1,0 +1,28 @@
+# One entry point for setup, tests and benchmarks. Setup finds a Python >= 3.12 by
+# itself (scripts/find_python.sh: PATH first, then pyenv) and installs the package
+# editable, with its test extra, into .venv inside the project.
+VENV := .venv
+PY := $(VENV)/bin/python
+export MUJOCO_GL ?= egl
+export HF_HUB_OFFLINE ?= 1
+export TOKENIZERS_PARALLELISM ?= false
+
+.PHONY: setup test bench clean-venv
+
+$(VENV)/.installed: pyproject.toml
+	@test -x $(PY) || $$(scripts/find_python.sh) -m venv $(VENV)
+	$(PY) -m pip install --upgrade pip
+	$(PY) -m pip install -e ".[test]"
+	@touch $@
+
+setup: $(VENV)/.installed
+
+test: setup
+	$(PY) -m pytest tests
+
+bench: setup
+	$(PY) benchmarks/bench_policy.py
+	$(PY) benchmarks/bench_dataloader.py
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,14 @@
+"""Viper as a LeRobot policy plugin (`--policy.type=viper`).
+
+Importing the package registers `ViperConfig` under the name "viper" (LeRobot's
+`register_third_party_plugins()` imports it for every `lerobot-*` command) and lets LeRobot
+0.6.1 honour the policy's per-modality data windows (`compat_lerobot`).
+"""
+
+from . import compat_lerobot
+from .configuration_viper import ViperConfig
+
+compat_lerobot.install()
+
+__all__ = ["ViperConfig"]
+__version__ = "0.1.0"

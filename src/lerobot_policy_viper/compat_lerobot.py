@@ -1,0 +1,83 @@
+"""Make LeRobot 0.6.1 honour per-modality delta indices, as LeRobot's main branch does.
+
+LeRobot 0.6.1's `resolve_delta_timestamps` applies `observation_delta_indices` to every
+`observation.*` key, cameras included: Viper's dense proprio window (-49..+50) would then decode
+100 camera frames per sample although the model uses 10. LeRobot's main branch reads optional
+`state_observation_delta_indices` (for `observation.state`) and `image_observation_delta_indices`
+(for `observation.image*`) and keeps `observation_delta_indices` for the other keys. This module
+installs that resolver in place of 0.6.1's, only for LeRobot versions known to lack it; configs
+without the optional properties resolve exactly as before.
+"""
+
+import functools
+import logging
+
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_PREFIX, OBS_STATE, REWARD
+from packaging.version import Version
+
+PATCHED_VERSIONS = ("0.6",)  # release series whose resolver lacks per-modality indices
+_MARK = "_viper_per_modality"
+
+
+def resolve_delta_timestamps(cfg, ds_meta, rename_map: dict[str, str] | None = None) -> dict[str, list] | None:
+    """LeRobot main's resolver: per-modality observation indices, falling back to the shared ones."""
+    image_indices = getattr(cfg, "image_observation_delta_indices", None)
+    state_indices = getattr(cfg, "state_observation_delta_indices", None)
+    image_indices = cfg.observation_delta_indices if image_indices is None else image_indices
+    state_indices = cfg.observation_delta_indices if state_indices is None else state_indices
+
+    delta_timestamps = {}
+    for key in ds_meta.features:
+        policy_key = (rename_map or {}).get(key, key)
+        if policy_key == REWARD and cfg.reward_delta_indices is not None:
+            delta_timestamps[key] = [i / ds_meta.fps for i in cfg.reward_delta_indices]
+        if policy_key == ACTION and cfg.action_delta_indices is not None:
+            delta_timestamps[key] = [i / ds_meta.fps for i in cfg.action_delta_indices]
+        if policy_key.startswith(OBS_IMAGE):
+            indices = image_indices
+        elif policy_key == OBS_STATE:
+            indices = state_indices
+        else:
+            indices = cfg.observation_delta_indices if policy_key.startswith(OBS_PREFIX) else None
+        if indices is not None:
+            delta_timestamps[key] = [i / ds_meta.fps for i in indices]
+    return delta_timestamps or None
+
+
+def needs_patch(version: str) -> bool:
+    release = Version(version).release
+    return any(".".join(map(str, release[:2])) == series for series in PATCHED_VERSIONS)
+
+
+def install(version: str | None = None) -> bool:
+    """Install the per-modality resolver into LeRobot if its version needs it; True if active."""
+    import lerobot
+    import lerobot.datasets
+    import lerobot.datasets.factory as factory
+
+    if not needs_patch(version or lerobot.__version__):
+        return False
+    if getattr(factory.resolve_delta_timestamps, _MARK, False):
+        return True
+
+    @functools.wraps(resolve_delta_timestamps)
+    def patched(cfg, ds_meta, rename_map=None):
+        return resolve_delta_timestamps(cfg, ds_meta, rename_map)
+
+    setattr(patched, _MARK, True)
+    patched.original = factory.resolve_delta_timestamps
+    factory.resolve_delta_timestamps = patched
+    lerobot.datasets.resolve_delta_timestamps = patched
+    logging.debug("lerobot_policy_viper: per-modality delta indices installed for LeRobot %s", lerobot.__version__)
+    return True
+
+
+def uninstall() -> None:
+    """Restore LeRobot's own resolver (used by benchmarks that measure both)."""
+    import lerobot.datasets
+    import lerobot.datasets.factory as factory
+
+    original = getattr(factory.resolve_delta_timestamps, "original", None)
+    if original is not None:
+        factory.resolve_delta_timestamps = original
+        lerobot.datasets.resolve_delta_timestamps = original

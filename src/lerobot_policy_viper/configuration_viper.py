@@ -1,0 +1,296 @@
+"""Configuration of the Viper policy (`--policy.type=viper`).
+
+Every default of `ViperConfig()` is the paper's setting (Viper, §III-C and §IV-A) or, where the
+paper is silent, the authors' release (see the field's comment).
+"""
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import (
+    ConstantWithWarmupSchedulerConfig,
+    CosineAnnealingWithWarmupSchedulerConfig,
+    LRSchedulerConfig,
+)
+from lerobot.utils.constants import OBS_STATE
+
+RESNET_BACKBONES = ("resnet18", "resnet34", "resnet50")
+SCHEDULERS = ("none", "constant_with_warmup", "cosine_annealing_with_warmup")
+ALOHA_STATE_SEGMENTS = (6, 1, 6, 1)  # left arm, left gripper, right arm, right gripper
+
+
+@PreTrainedConfig.register_subclass("viper")
+@dataclass
+class ViperConfig(PreTrainedConfig):
+    """Viper: an NMPC-style closed loop around a unified predictive transformer.
+
+    At time n the model reads the last `proprio_history` proprioceptive states, exteroceptive
+    tokens (camera feature maps of `image_history_frames` frames `image_history_stride` steps
+    apart, or the environment state at those frames) and `horizon` action queries, and predicts
+    in one pass N future proprio states, the exteroceptive features at the sparse steps
+    `image_target_steps`, and N actions. The first `n_action_steps` (mu) actions are executed,
+    then it re-plans.
+
+    Args:
+        horizon: prediction horizon N (future proprio states and actions per query).
+        n_action_steps: mu, actions executed per query before re-planning (1 in simulation, 5 on
+            the paper's real robot).
+        proprio_history: number of past proprio states fed to the model (t-H+1..t); must be at
+            least `horizon`, because the last N proprio output tokens predict x(n+1)..x(n+N).
+        image_history_frames: camera frames (or environment-state frames) in the history.
+        image_history_stride: steps between those frames (5 frames, stride 10: t-40..t).
+        image_target_steps: sparse k at which the future exteroceptive features are predicted
+            and penalised (eq. 5); at most `image_history_frames` of them, each in 1..N. Empty
+            disables the exteroceptive prediction.
+        vision_backbone: torchvision ResNet used for camera features (layer4 maps).
+        pretrained_backbone_weights: torchvision weights name, e.g. "ResNet18_Weights.IMAGENET1K_V1";
+            None (the default) trains from scratch and needs no download.
+        freeze_backbone_stem: freeze conv1, bn1 and layer1 of the backbone (as the release does).
+        frozen_batch_norm: use FrozenBatchNorm2d in the backbone (statistics never updated, as
+            in ACT/DETR and the release).
+        dim_model: transformer width.
+        n_heads: attention heads.
+        dim_feedforward: MLP hidden size.
+        n_layers: transformer layers (bidirectional self-attention over all tokens).
+        feedforward_activation: "gelu" or "relu".
+        pre_norm: LayerNorm before (True) or after (False, the release) each sub-block.
+        dropout: dropout in the transformer.
+        joint_embed_dim: per-joint embedding size: every proprio scalar is lifted to this size
+            before the static/dynamic encodings and flattened into one token per time step.
+        use_static_encoding: add a learned vector per proprio segment to the joint embedding
+            ("soft constraint", static part).
+        use_dynamic_encoding: residual depthwise 3x3 Conv2d over the (time x joint) grid of the
+            history ("soft constraint", dynamic part).
+        state_segments: lengths of the proprio segments for the static encoding (must sum to the
+            state size). None picks: 14 -> (6, 1, 6, 1) (ALOHA: arm, gripper, arm, gripper);
+            otherwise (d - 1, 1) (one arm and its gripper); 1 -> (1,).
+        normalize_image_targets: layer-normalise each target feature vector (over channels, no
+            affine) before the MSE. The targets are detached but come from the backbone being
+            trained, so raw targets let it lower the image term just by shrinking all features;
+            normalised targets remove that shortcut. False compares raw features (the release).
+        predict_states: predict future proprio states and image features besides the actions
+            (False is Table II's "actions only" ablation).
+        state_loss_weight: w1, L1 on future proprio states (release: 0.05).
+        image_loss_weight: w2, MSE on future exteroceptive features (release: 0.1).
+        action_loss_weight: lambda, L1 on actions (release: 1.0).
+        temporal_ensemble_coeff: if set, ACT's temporal ensembling over the predicted chunks
+            (for comparison only; the paper executes mu actions with no ensembling).
+        optimizer_lr: AdamW learning rate (release: 1e-5).
+        optimizer_lr_backbone: backbone learning rate (release: 1e-5).
+        optimizer_weight_decay: AdamW weight decay (release: 1e-4).
+        optimizer_grad_clip_norm: gradient clipping norm used by lerobot-train.
+        scheduler: learning-rate schedule, one of "none" (the release), "constant_with_warmup",
+            "cosine_annealing_with_warmup".
+        scheduler_warmup_steps: warm-up steps of the schedule.
+    """
+
+    # Input / output structure.
+    horizon: int = 50
+    n_action_steps: int = 1
+    proprio_history: int = 50
+    image_history_frames: int = 5
+    image_history_stride: int = 10
+    image_target_steps: tuple[int, ...] = (10, 20, 30, 40, 50)
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ENV": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+
+    # Vision backbone.
+    vision_backbone: str = "resnet18"
+    pretrained_backbone_weights: str | None = None
+    freeze_backbone_stem: bool = True
+    frozen_batch_norm: bool = True
+
+    # Transformer.
+    dim_model: int = 512
+    n_heads: int = 8
+    dim_feedforward: int = 2048
+    n_layers: int = 7
+    feedforward_activation: str = "gelu"
+    pre_norm: bool = False
+    dropout: float = 0.1
+
+    # Soft constraints (static / dynamic encoding of the proprio history).
+    joint_embed_dim: int = 64
+    use_static_encoding: bool = True
+    use_dynamic_encoding: bool = True
+    state_segments: tuple[int, ...] | None = None
+
+    # Loss J_N (eq. 7).
+    predict_states: bool = True
+    state_loss_weight: float = 0.05
+    image_loss_weight: float = 0.1
+    action_loss_weight: float = 1.0
+    normalize_image_targets: bool = True
+
+    # Inference.
+    temporal_ensemble_coeff: float | None = None
+
+    # Training presets.
+    optimizer_lr: float = 1e-5
+    optimizer_lr_backbone: float = 1e-5
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler: str = "none"
+    scheduler_warmup_steps: int = 500
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.image_target_steps = tuple(self.image_target_steps)
+        if self.state_segments is not None:
+            self.state_segments = tuple(self.state_segments)
+        for name in ("horizon", "n_action_steps", "proprio_history", "image_history_frames",
+                     "image_history_stride", "dim_model", "n_heads", "dim_feedforward", "n_layers",
+                     "joint_embed_dim"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")
+        if self.n_action_steps > self.horizon:
+            raise ValueError(
+                f"`n_action_steps` (mu={self.n_action_steps}) must not exceed `horizon` (N={self.horizon})."
+            )
+        if self.proprio_history < self.horizon:
+            raise ValueError(
+                f"`proprio_history` ({self.proprio_history}) must be >= `horizon` ({self.horizon}): the last "
+                "N proprio output tokens predict the N future states."
+            )
+        if (self.image_history_frames - 1) * self.image_history_stride > self.proprio_history - 1:
+            raise ValueError(
+                f"The image history spans {(self.image_history_frames - 1) * self.image_history_stride} steps "
+                f"(image_history_frames={self.image_history_frames}, image_history_stride="
+                f"{self.image_history_stride}), more than the proprio history t-{self.proprio_history - 1}..t."
+            )
+        if len(self.image_target_steps) > self.image_history_frames:
+            raise ValueError(
+                f"`image_target_steps` {self.image_target_steps} has more entries than "
+                f"`image_history_frames` ({self.image_history_frames}): each target is predicted by the "
+                "output tokens of one history frame."
+            )
+        bad = [k for k in self.image_target_steps if not 1 <= k <= self.horizon]
+        if bad or len(set(self.image_target_steps)) != len(self.image_target_steps):
+            raise ValueError(
+                f"`image_target_steps` must be distinct steps in 1..horizon={self.horizon}, got "
+                f"{self.image_target_steps}."
+            )
+        if self.vision_backbone not in RESNET_BACKBONES:
+            raise ValueError(f"`vision_backbone` must be one of {RESNET_BACKBONES}, got {self.vision_backbone!r}.")
+        if self.dim_model % self.n_heads:
+            raise ValueError(
+                f"`dim_model` ({self.dim_model}) must be divisible by `n_heads` ({self.n_heads})."
+            )
+        if self.feedforward_activation not in ("gelu", "relu"):
+            raise ValueError(
+                f"`feedforward_activation` must be 'gelu' or 'relu', got {self.feedforward_activation!r}."
+            )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"`dropout` must be in [0, 1), got {self.dropout!r}.")
+        for name in ("state_loss_weight", "image_loss_weight", "action_loss_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"`{name}` must be >= 0, got {getattr(self, name)!r}.")
+        if self.action_loss_weight == 0:
+            raise ValueError("`action_loss_weight` (lambda) must be > 0: the policy acts with these actions.")
+        if self.state_segments is not None and (
+            not self.state_segments or any(int(s) < 1 for s in self.state_segments)
+        ):
+            raise ValueError(f"`state_segments` must be positive lengths, got {self.state_segments!r}.")
+        if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
+            raise ValueError(
+                "`n_action_steps` must be 1 with temporal ensembling (the policy is queried every step), "
+                f"got {self.n_action_steps}."
+            )
+        if self.scheduler not in SCHEDULERS:
+            raise ValueError(f"`scheduler` must be one of {SCHEDULERS}, got {self.scheduler!r}.")
+        if self.optimizer_lr <= 0 or self.optimizer_lr_backbone < 0:
+            raise ValueError(
+                f"learning rates must be positive, got optimizer_lr={self.optimizer_lr!r}, "
+                f"optimizer_lr_backbone={self.optimizer_lr_backbone!r}."
+            )
+
+    # ----------------------------------------------------------------- features
+    def validate_features(self) -> None:
+        if self.robot_state_feature is None:
+            raise ValueError(
+                f"Viper needs `{OBS_STATE}` among the input features, got {sorted(self.input_features or {})}."
+            )
+        if not self.image_features and self.env_state_feature is None:
+            raise ValueError(
+                "Viper needs at least one camera (`observation.images.*`) or `observation.environment_state` "
+                f"among the input features, got {sorted(self.input_features or {})}."
+            )
+        shapes = {ft.shape for ft in self.image_features.values()}
+        if len(shapes) > 1:
+            raise ValueError(f"All cameras must have the same shape, got {self.image_features}.")
+        state_dim = self.robot_state_feature.shape[0]
+        segments = self.resolved_state_segments()
+        if sum(segments) != state_dim:
+            raise ValueError(
+                f"`state_segments` {segments} sum to {sum(segments)}, but `{OBS_STATE}` has {state_dim} dims."
+            )
+
+    def resolved_state_segments(self) -> tuple[int, ...]:
+        """Segment lengths of the proprio vector used by the static encoding."""
+        if self.state_segments is not None:
+            return tuple(int(s) for s in self.state_segments)
+        d = self.robot_state_feature.shape[0]
+        if d == sum(ALOHA_STATE_SEGMENTS):
+            return ALOHA_STATE_SEGMENTS
+        return (d - 1, 1) if d > 1 else (1,)
+
+    @property
+    def uses_images(self) -> bool:
+        """Camera features are the exteroceptive input (else the environment state is)."""
+        return bool(self.image_features)
+
+    # ------------------------------------------------------------ data windows
+    @property
+    def image_history_offsets(self) -> list[int]:
+        """Offsets of the history frames, oldest first: [-40, -30, -20, -10, 0] by default."""
+        return [-(self.image_history_frames - 1 - i) * self.image_history_stride
+                for i in range(self.image_history_frames)]
+
+    @property
+    def image_observation_delta_indices(self) -> list[int]:
+        """Camera frames the model uses: history frames, then future target frames."""
+        return self.image_history_offsets + list(self.image_target_steps)
+
+    @property
+    def state_observation_delta_indices(self) -> list[int]:
+        """Dense proprio window: H past states (t-H+1..t) and N future ones (t+1..t+N)."""
+        return list(range(1 - self.proprio_history, self.horizon + 1))
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        # LeRobot 0.6.1 applies this one list to every `observation.*` key; LeRobot's main branch
+        # (and our compat module) use it only for keys other than the state and cameras, i.e. the
+        # environment state. The dense window is right for all keys, just slow for cameras.
+        return self.state_observation_delta_indices
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    # ------------------------------------------------------------------ presets
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> LRSchedulerConfig | None:
+        if self.scheduler == "constant_with_warmup":
+            return ConstantWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
+        if self.scheduler == "cosine_annealing_with_warmup":
+            return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
+        return None

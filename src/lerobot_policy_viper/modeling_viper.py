@@ -1,0 +1,472 @@
+"""Viper: the unified predictive model (`ViperModel`) and its LeRobot policy (`ViperPolicy`).
+
+Paper notation: at time n the model sees the proprio history x_pro(n-H+1..n), exteroceptive
+tokens (camera feature maps or the environment state at n-40, .., n) and N action queries, and
+predicts x_pro(n+1..n+N), the exteroceptive features at the sparse steps k, and u(0..N-1).
+The policy executes the first mu actions and re-plans (receding horizon).
+"""
+
+from collections import deque
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+import torchvision
+from lerobot.policies.act.modeling_act import ACTSinusoidalPositionEmbedding2d, ACTTemporalEnsembler
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from safetensors.torch import load_file
+from torch import Tensor, nn
+from torchvision.models._utils import IntermediateLayerGetter
+from torchvision.ops.misc import FrozenBatchNorm2d
+
+from .configuration_viper import ViperConfig
+
+
+# --------------------------------------------------------------------------- building blocks
+class ProprioEncoder(nn.Module):
+    """Proprio history -> one token per time step, with the static and dynamic encodings.
+
+    Every scalar x_j(t) is lifted to a `joint_embed_dim` vector; the static encoding adds one
+    learned vector per segment (arm / gripper); the dynamic encoding is a residual depthwise 3x3
+    convolution over the (time x joint) grid; the joints of a step are flattened and projected.
+    """
+
+    def __init__(self, config: ViperConfig, state_dim: int):
+        super().__init__()
+        e = config.joint_embed_dim
+        self.lift = nn.Linear(1, e)
+        segments = config.resolved_state_segments()
+        segment_of_joint = torch.repeat_interleave(torch.arange(len(segments)), torch.tensor(segments))
+        self.register_buffer("segment_of_joint", segment_of_joint, persistent=False)
+        self.static = nn.Embedding(len(segments), e) if config.use_static_encoding else None
+        self.dynamic = nn.Conv2d(e, e, 3, padding=1, groups=e) if config.use_dynamic_encoding else None
+        self.proj = nn.Linear(state_dim * e, config.dim_model)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """x: (B, H, S) normalised states -> (B, H, D) tokens."""
+        e = self.lift(x.unsqueeze(-1))  # (B, H, S, E)
+        if self.static is not None:
+            e = e + self.static(self.segment_of_joint)  # one vector per segment, broadcast over B, H
+        if self.dynamic is not None:
+            e = e + self.dynamic(e.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)  # conv over (time x joint)
+        return self.proj(e.flatten(2))
+
+
+class ImageBackbone(nn.Module):
+    """torchvision ResNet up to layer4: (B, 3, h, w) -> (B, C, h/32, w/32)."""
+
+    def __init__(self, config: ViperConfig):
+        super().__init__()
+        norm_layer = FrozenBatchNorm2d if config.frozen_batch_norm else nn.BatchNorm2d
+        resnet = getattr(torchvision.models, config.vision_backbone)(
+            weights=config.pretrained_backbone_weights, norm_layer=norm_layer
+        )
+        self.out_channels = resnet.fc.in_features
+        self.body = IntermediateLayerGetter(resnet, return_layers={"layer4": "feature_map"})
+        if config.freeze_backbone_stem:
+            for name, p in self.body.named_parameters():
+                if name.startswith(("conv1", "bn1", "layer1")):
+                    p.requires_grad_(False)
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.body(images)["feature_map"]
+
+
+def transformer_layer(config: ViperConfig) -> nn.TransformerEncoderLayer:
+    return nn.TransformerEncoderLayer(
+        d_model=config.dim_model,
+        nhead=config.n_heads,
+        dim_feedforward=config.dim_feedforward,
+        dropout=config.dropout,
+        activation=config.feedforward_activation,
+        batch_first=True,
+        norm_first=config.pre_norm,
+    )
+
+
+# --------------------------------------------------------------------------- the model
+class ViperModel(nn.Module):
+    """Unified predictive model: one bidirectional self-attention stack over
+    [H proprio tokens, exteroceptive tokens, N action queries].
+
+    Heads: the last N proprio output tokens -> x_pro(n+1..n+N); the output tokens of the last M
+    history frames -> exteroceptive features at the M sparse steps k (same order as the targets:
+    camera, target step, row, column); the N query outputs -> u(0..N-1).
+    """
+
+    def __init__(self, config: ViperConfig):
+        super().__init__()
+        self.config = config
+        d = config.dim_model
+        self.state_dim = config.robot_state_feature.shape[0]
+        self.action_dim = config.action_feature.shape[0]
+        self.n_frames = config.image_history_frames
+        self.n_targets = len(config.image_target_steps) if config.predict_states else 0
+
+        self.proprio_encoder = ProprioEncoder(config, self.state_dim)
+        self.proprio_pos = nn.Parameter(torch.randn(config.proprio_history, d) * 0.02)
+        self.action_queries = nn.Parameter(torch.randn(config.horizon, d) * 0.02)
+
+        if config.uses_images:
+            self.n_cameras = len(config.image_features)
+            self.backbone = ImageBackbone(config)
+            self.extero_channels = self.backbone.out_channels
+            self.image_proj = nn.Linear(self.extero_channels, d)  # the release's 1x1 conv
+            self.spatial_pos = ACTSinusoidalPositionEmbedding2d(d // 2)
+        else:
+            self.n_cameras = 1
+            self.extero_channels = config.env_state_feature.shape[0]
+            self.env_proj = nn.Linear(self.extero_channels, d)
+        self.frame_pos = nn.Parameter(torch.randn(self.n_cameras * self.n_frames, d) * 0.02)
+
+        self.layers = nn.ModuleList(transformer_layer(config) for _ in range(config.n_layers))
+        self.final_norm = nn.LayerNorm(d) if config.pre_norm else nn.Identity()
+        self.action_head = nn.Linear(d, self.action_dim)
+        self.state_head = nn.Linear(d, self.state_dim) if config.predict_states else None
+        self.extero_head = nn.Linear(d, self.extero_channels) if self.n_targets else None
+
+    # ---- exteroceptive encoding
+    def encode_images(self, images: Tensor) -> Tensor:
+        """(..., 3, h, w) normalised images -> (..., C, h', w') backbone feature maps."""
+        lead = images.shape[:-3]
+        maps = self.backbone(images.flatten(0, -4))
+        return maps.unflatten(0, lead)
+
+    def extero_tokens(self, extero: Tensor) -> Tensor:
+        """Exteroceptive input -> tokens (B, T_e, D).
+
+        extero: camera feature maps (B, n_cam, F, C, h', w') -> T_e = n_cam * F * h' * w' tokens in
+        (camera, frame, row, column) order; or environment states (B, F, E) -> T_e = F tokens.
+        """
+        if not self.config.uses_images:
+            return self.env_proj(extero) + self.frame_pos
+        b, n_cam, n_frames, _, h, w = extero.shape
+        tokens = self.image_proj(extero.flatten(-2).transpose(-1, -2))  # (B, n_cam, F, h'w', D)
+        spatial = self.spatial_pos(extero[0, 0]).flatten(2).transpose(1, 2)  # (1, h'w', D)
+        frame = self.frame_pos.view(n_cam, n_frames, 1, -1)
+        return (tokens + spatial + frame).flatten(1, 3)
+
+    # ---- forward
+    def forward(self, state_history: Tensor, extero: Tensor, return_layers: bool = False) -> dict[str, Tensor]:
+        """One query of the unified predictive model.
+
+        Args:
+            state_history: (B, H, S) normalised proprio states x_pro(n-H+1..n).
+            extero: (B, n_cam, F, C, h', w') feature maps of the history frames, or (B, F, E)
+                normalised environment states at those frames.
+            return_layers: also return every layer's predicted proprio trajectory (paper Fig. 4).
+
+        Returns a dict with
+            "action": (B, N, A) u(0..N-1);
+            "state": (B, N, S) x_pro(n+1..n+N), if `predict_states`;
+            "extero": (B, n_cam, M, h'w', C) or (B, M, E) features at the sparse k, if predicted;
+            "state_layers": (L, B, N, S), if `return_layers` and `predict_states`.
+        """
+        b, h, _ = state_history.shape
+        n = self.config.horizon
+        x = torch.cat(
+            [
+                self.proprio_encoder(state_history) + self.proprio_pos,
+                self.extero_tokens(extero),
+                self.action_queries.expand(b, -1, -1),
+            ],
+            dim=1,
+        )
+        state_layers = []
+        for layer in self.layers:
+            x = layer(x)
+            if return_layers and self.state_head is not None:
+                state_layers.append(self.state_head(self.final_norm(x[:, h - n : h])))
+        x = self.final_norm(x)
+
+        out = {"action": self.action_head(x[:, -n:])}
+        if self.state_head is not None:
+            out["state"] = self.state_head(x[:, h - n : h])
+        if self.extero_head is not None:
+            out["extero"] = self.extero_head(self._target_frame_tokens(x[:, h:-n]))
+        if state_layers:
+            out["state_layers"] = torch.stack(state_layers)
+        return out
+
+    def _target_frame_tokens(self, extero_out: Tensor) -> Tensor:
+        """Output tokens of the last M history frames, one group per sparse target step."""
+        m = self.n_targets
+        if not self.config.uses_images:
+            return extero_out[:, -m:]  # (B, M, D)
+        b = extero_out.shape[0]
+        per_frame = extero_out.reshape(b, self.n_cameras, self.n_frames, -1, extero_out.shape[-1])
+        return per_frame[:, :, -m:]  # (B, n_cam, M, h'w', D)
+
+
+# --------------------------------------------------------------------------- cost (eq. 4-7)
+def masked_mean(err: Tensor, valid: Tensor) -> Tensor:
+    """Mean of `err` over entries whose leading dims are `valid` (True = real data)."""
+    valid = valid.reshape(valid.shape + (1,) * (err.dim() - valid.dim())).expand_as(err)
+    return (err * valid).sum() / valid.sum().clamp_min(1)
+
+
+def cost_terms(pred: dict[str, Tensor], ref: dict[str, Tensor], config: ViperConfig) -> dict[str, Tensor]:
+    """Per-step distances of eq. (5)-(6), before weighting, each (B, N) or (B, M):
+
+    "state": mean |x_hat_pro(k) - x_pro_ref(n+k)|_1, "action": mean |u(k) - u_ref(n+k)|_1,
+    "extero": mean ||x_hat_img(k) - x_img_ref(n+k)||^2 at the sparse k.
+    """
+    terms = {"action": (pred["action"] - ref["action"]).abs().mean(-1)}
+    if "state" in pred:
+        terms["state"] = (pred["state"] - ref["state"]).abs().mean(-1)
+    if "extero" in pred:
+        sq = (pred["extero"] - ref["extero"]).pow(2)
+        terms["extero"] = sq.mean(-1) if not config.uses_images else sq.mean((-1, -2)).mean(1)
+    return terms
+
+
+def stage_costs(terms: dict[str, Tensor], config: ViperConfig) -> Tensor:
+    """Stage cost l(n+k) = d_X + lambda * d_U for k = 0..N-1 (eq. 4), shape (B, N).
+
+    The image term enters only at the sparse steps (target step k maps to index k-1).
+    """
+    cost = config.action_loss_weight * terms["action"]
+    if "state" in terms:
+        cost = cost + config.state_loss_weight * terms["state"]
+    if "extero" in terms:
+        cols = torch.tensor(config.image_target_steps, device=cost.device) - 1
+        cost = cost.index_add(1, cols, config.image_loss_weight * terms["extero"])
+    return cost
+
+
+def viper_loss(terms: dict[str, Tensor], valid: dict[str, Tensor], config: ViperConfig) -> tuple[Tensor, dict]:
+    """J_N of eq. (7), averaged over the horizon and masked where the episode has ended."""
+    weights = {"action": config.action_loss_weight, "state": config.state_loss_weight,
+               "extero": config.image_loss_weight}
+    parts = {name: masked_mean(err, valid[name]) for name, err in terms.items()}
+    loss = sum(weights[name] * value for name, value in parts.items())
+    info = {f"{name}_{'mse' if name == 'extero' else 'l1'}": value.item() for name, value in parts.items()}
+    return loss, info
+
+
+# --------------------------------------------------------------------------- the policy
+class ViperPolicy(PreTrainedPolicy):
+    """LeRobot policy around `ViperModel`.
+
+    Inference state: a queue of the last H normalised states, per camera a queue of backbone
+    feature maps of the last (F-1)*stride+1 frames (the backbone runs once per step, on the new
+    frame only), the queue of planned actions, and optionally ACT's temporal ensembler. At an
+    episode's start the histories are filled with copies of the first observation, which is
+    exactly what the dataset gives in training (LeRobot clamps indices to the episode).
+    """
+
+    config_class = ViperConfig
+    name = "viper"
+
+    def __init__(self, config: ViperConfig, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.model = ViperModel(config)
+        self.temporal_ensembler = (
+            ACTTemporalEnsembler(config.temporal_ensemble_coeff, config.horizon)
+            if config.temporal_ensemble_coeff is not None
+            else None
+        )
+        self.reset()
+
+    # ---- optimisation
+    def get_optim_params(self) -> list[dict]:
+        backbone = [p for n, p in self.named_parameters() if n.startswith("model.backbone") and p.requires_grad]
+        rest = [p for n, p in self.named_parameters() if not n.startswith("model.backbone") and p.requires_grad]
+        groups = [{"params": rest}]
+        if backbone:
+            groups.append({"params": backbone, "lr": self.config.optimizer_lr_backbone})
+        return groups
+
+    # ---- inference state
+    def reset(self):
+        """Clear the histories and planned actions; call at every environment reset."""
+        self._state_queue: deque[Tensor] = deque(maxlen=self.config.proprio_history)
+        span = -self.config.image_history_offsets[0] + 1
+        self._extero_queues: dict[str, deque[Tensor]] = {key: deque(maxlen=span) for key in self._extero_keys}
+        self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        if self.temporal_ensembler is not None:
+            self.temporal_ensembler.reset()
+
+    @property
+    def _extero_keys(self) -> list[str]:
+        return list(self.config.image_features) if self.config.uses_images else [OBS_ENV_STATE]
+
+    def _observe(self, batch: dict[str, Tensor]) -> None:
+        """Push one observation into the histories (running the backbone on the new frame only)."""
+        check_observation(batch, self.config)
+        self._push(self._state_queue, batch[OBS_STATE])
+        for key, queue in self._extero_queues.items():
+            value = self.model.encode_images(batch[key]) if self.config.uses_images else batch[key]
+            self._push(queue, value)
+
+    @staticmethod
+    def _push(queue: deque, value: Tensor) -> None:
+        if not queue:  # episode start: pad the history with the first observation
+            queue.extend([value] * queue.maxlen)
+        else:
+            queue.append(value)
+
+    def _history_inputs(self) -> tuple[Tensor, Tensor]:
+        """(state_history (B, H, S), extero) from the inference histories."""
+        state_history = torch.stack(list(self._state_queue), dim=1)
+        offsets = self.config.image_history_offsets
+        per_key = [torch.stack([q[q.maxlen - 1 + o] for o in offsets], dim=1) for q in self._extero_queues.values()]
+        extero = torch.stack(per_key, dim=1) if self.config.uses_images else per_key[0]
+        return state_history, extero
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """Observe one step (normalised, batched) and return the planned (B, N, A) actions."""
+        self.eval()
+        self._observe(batch)
+        return self.model(*self._history_inputs())["action"]
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """Return the action for this step: re-plan every mu steps, execute the first mu actions."""
+        self.eval()
+        if self.temporal_ensembler is not None:
+            return self.temporal_ensembler.update(self.predict_action_chunk(batch))
+        if self._action_queue:
+            self._observe(batch)  # keep the histories current between re-plans
+        else:
+            actions = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
+            self._action_queue.extend(actions.transpose(0, 1))
+        return self._action_queue.popleft()
+
+    # ---- training
+    def training_inputs(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict, dict]:
+        """Split a training batch into model inputs, references and validity masks.
+
+        Returns (state_history, extero, ref, valid) where ref / valid hold "action", "state" and
+        "extero" entries aligned with the model's outputs.
+        """
+        check_training_batch(batch, self.config)
+        cfg, h = self.config, self.config.proprio_history
+        ref = {ACTION: batch[ACTION]}
+        valid = {ACTION: ~batch[f"{ACTION}_is_pad"]}
+        state = batch[OBS_STATE]
+        ref["state"], valid["state"] = state[:, h:], ~batch[f"{OBS_STATE}_is_pad"][:, h:]
+        hist_idx, target_idx = window_positions(cfg, batch[self._extero_keys[0]].shape[1])
+        if cfg.uses_images:
+            images = torch.stack([batch[k] for k in self._extero_keys], dim=1)  # (B, n_cam, T, 3, h, w)
+            extero = self.model.encode_images(images[:, :, hist_idx])
+            if self.model.n_targets:
+                with torch.no_grad():  # targets come from the same backbone, never trained through
+                    target = self.model.encode_images(images[:, :, target_idx])
+                target = target.flatten(-2).transpose(-1, -2)  # (B, n_cam, M, h'w', C)
+                if cfg.normalize_image_targets:
+                    target = F.layer_norm(target, target.shape[-1:])
+                ref["extero"] = target
+                pads = torch.stack([batch[f"{k}_is_pad"][:, target_idx] for k in self._extero_keys], 1)
+                valid["extero"] = ~pads.any(1)
+        else:
+            env = batch[OBS_ENV_STATE]
+            extero = env[:, hist_idx]
+            ref["extero"] = env[:, target_idx]
+            valid["extero"] = ~batch[f"{OBS_ENV_STATE}_is_pad"][:, target_idx]
+        return state[:, :h], extero, ref, valid
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
+        """Loss J_N (eq. 7) on a training batch; returns (loss, {term: float})."""
+        state_history, extero, ref, valid = self.training_inputs(batch)
+        pred = self.model(state_history, extero)
+        terms = cost_terms(pred, ref, self.config)
+        loss, info = viper_loss(terms, valid, self.config)
+        info["loss"] = loss.item()
+        return loss, info
+
+    # ---- checkpoints
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """Load weights, refusing any checkpoint that does not match the config exactly."""
+        try:
+            state_dict = load_file(model_file, device=str(map_location) if map_location else "cpu")
+        except Exception as e:  # corrupt or truncated file
+            raise ValueError(f"Cannot read Viper weights from {model_file}: {e}") from e
+        expected = model.state_dict()
+        missing = sorted(set(expected) - set(state_dict))
+        unexpected = sorted(set(state_dict) - set(expected))
+        mismatched = [
+            f"{k}: checkpoint {tuple(state_dict[k].shape)} vs model {tuple(v.shape)}"
+            for k, v in expected.items()
+            if k in state_dict and state_dict[k].shape != v.shape
+        ]
+        if missing or unexpected or mismatched:
+            raise ValueError(
+                f"Viper checkpoint {Path(model_file).parent} does not match its config: "
+                f"missing={missing[:10]} unexpected={unexpected[:10]} shape_mismatch={mismatched[:10]}"
+            )
+        model.load_state_dict(state_dict, strict=True)
+        return model
+
+
+# --------------------------------------------------------------------------- input handling
+def window_positions(config: ViperConfig, length: int) -> tuple[list[int], list[int]]:
+    """Positions of the history frames and of the sparse targets inside a data window.
+
+    The window is either the sparse one asked for by `image_observation_delta_indices`
+    (history frames then targets) or the dense one of `state_observation_delta_indices`
+    (t-H+1..t+N, what LeRobot 0.6.1 gives every key without the compat module).
+    """
+    f = config.image_history_frames
+    sparse = config.image_observation_delta_indices
+    if length == len(sparse):
+        return list(range(f)), list(range(f, len(sparse)))
+    dense = config.state_observation_delta_indices
+    if length != len(dense):
+        raise ValueError(
+            f"Expected an exteroceptive window of {len(sparse)} frames {sparse} or {len(dense)} dense "
+            f"frames, got {length}."
+        )
+    origin = config.proprio_history - 1
+    return [origin + o for o in config.image_history_offsets], [origin + k for k in config.image_target_steps]
+
+
+def _check_finite(key: str, value: Tensor) -> None:
+    if not torch.isfinite(value).all():
+        raise ValueError(f"`{key}` contains NaN or infinite values.")
+
+
+def _check_features(batch: dict[str, Tensor], config: ViperConfig, time_dims: int) -> None:
+    """Keys, shapes and finiteness of every input feature (with `time_dims` window dims)."""
+    keys = [OBS_STATE] + (list(config.image_features) if config.uses_images else [OBS_ENV_STATE])
+    for key in keys:
+        if key not in batch:
+            raise KeyError(f"Viper input `{key}` is missing from the batch (keys: {sorted(batch)}).")
+        value = batch[key]
+        expected = tuple(config.input_features[key].shape)
+        if value.dim() != 1 + time_dims + len(expected) or tuple(value.shape[1 + time_dims :]) != expected:
+            raise ValueError(
+                f"`{key}` has shape {tuple(value.shape)}; expected (batch,{' time,' * time_dims} "
+                f"{', '.join(map(str, expected))})."
+            )
+        _check_finite(key, value)
+
+
+def check_observation(batch: dict[str, Tensor], config: ViperConfig) -> None:
+    """Validate one batched observation for inference."""
+    _check_features(batch, config, time_dims=0)
+
+
+def check_training_batch(batch: dict[str, Tensor], config: ViperConfig) -> None:
+    """Validate a training batch with the data windows of the config's delta indices."""
+    _check_features(batch, config, time_dims=1)
+    window = len(config.state_observation_delta_indices)
+    if batch[OBS_STATE].shape[1] != window:
+        raise ValueError(
+            f"`{OBS_STATE}` window has {batch[OBS_STATE].shape[1]} steps, expected {window} "
+            f"(delta indices {config.state_observation_delta_indices[0]}..{config.horizon})."
+        )
+    for key in [ACTION, f"{ACTION}_is_pad", f"{OBS_STATE}_is_pad"]:
+        if key not in batch:
+            raise KeyError(f"Training batch lacks `{key}` (was the dataset built with the policy's delta indices?).")
+    if batch[ACTION].shape[1:] != (config.horizon, config.action_feature.shape[0]):
+        raise ValueError(
+            f"`{ACTION}` has shape {tuple(batch[ACTION].shape)}; expected (batch, {config.horizon}, "
+            f"{config.action_feature.shape[0]})."
+        )
+    _check_finite(ACTION, batch[ACTION])

@@ -18,7 +18,8 @@ IMG = "observation.images.top"
 H_IMG, W_IMG = 64, 96
 
 
-def make_tiny_dataset(root, n_episodes=3, length=40, state_dim=14, env_dim=7, use_videos=False, seed=0):
+def make_tiny_dataset(root, n_episodes=3, length=40, state_dim=14, env_dim=7, use_videos=False, seed=0,
+                      with_images=True):
     """A real LeRobotDataset: smooth state/action trajectories, small top images, env state."""
     features = {
         OBS_STATE: {"dtype": "float32", "shape": (state_dim,), "names": None},
@@ -27,6 +28,8 @@ def make_tiny_dataset(root, n_episodes=3, length=40, state_dim=14, env_dim=7, us
               "names": ["height", "width", "channels"]},
         ACTION: {"dtype": "float32", "shape": (state_dim,), "names": None},
     }
+    if not with_images:
+        features.pop(IMG)
     ds = LeRobotDataset.create("local/tiny", fps=50, features=features, root=root, use_videos=use_videos)
     rng = np.random.default_rng(seed)
     for _ in range(n_episodes):
@@ -35,13 +38,15 @@ def make_tiny_dataset(root, n_episodes=3, length=40, state_dim=14, env_dim=7, us
             state = np.sin(0.1 * t + phase).astype(np.float32)
             img = np.zeros((H_IMG, W_IMG, 3), np.uint8)
             img[:, : 1 + (t * 2) % W_IMG] = (rng.integers(0, 255, 3)).astype(np.uint8)
-            ds.add_frame({
+            frame = {
                 OBS_STATE: state,
                 OBS_ENV_STATE: np.cos(0.05 * t + phase[:env_dim]).astype(np.float32),
-                IMG: img,
                 ACTION: np.sin(0.1 * (t + 1) + phase).astype(np.float32),
                 "task": "tiny task",
-            })
+            }
+            if with_images:
+                frame[IMG] = img
+            ds.add_frame(frame)
         ds.save_episode()
     ds.finalize()
     return ds

@@ -1,0 +1,351 @@
+"""ViperPolicy / ViperModel behaviour on small configs (real LeRobot classes, no mocks)."""
+
+import copy
+
+import pytest
+import torch
+from conftest import IMG, random_training_batch, small_config
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+from lerobot_policy_viper.configuration_viper import ViperConfig
+from lerobot_policy_viper.modeling_viper import ViperPolicy
+
+
+def make_policy(seed=0, **kw) -> ViperPolicy:
+    torch.manual_seed(seed)
+    return ViperPolicy(small_config(**kw))
+
+
+def observation(cfg, generator, batch_size=2):
+    obs = {OBS_STATE: torch.randn(batch_size, cfg.robot_state_feature.shape[0], generator=generator)}
+    for key, ft in cfg.image_features.items():
+        obs[key] = torch.randn(batch_size, *ft.shape, generator=generator)
+    if cfg.env_state_feature is not None and not cfg.image_features:
+        obs[OBS_ENV_STATE] = torch.randn(batch_size, cfg.env_state_feature.shape[0], generator=generator)
+    return obs
+
+
+def assert_same_batch(before, after):
+    assert before.keys() == after.keys()
+    for key in before:
+        assert torch.equal(before[key], after[key]), key
+
+
+# ------------------------------------------------------------------------------ parameters
+def test_paper_preset_parameter_count_matches_paper():
+    cfg = small_config(image=(3, 480, 640), horizon=50, proprio_history=50, image_history_frames=5,
+                       image_history_stride=10, image_target_steps=(10, 20, 30, 40, 50), dim_model=512,
+                       n_heads=8, dim_feedforward=2048, n_layers=7, joint_embed_dim=64, dropout=0.1)
+    defaults = ViperConfig()
+    for name in ("horizon", "proprio_history", "dim_model", "n_layers", "dim_feedforward", "n_heads",
+                 "joint_embed_dim", "image_history_frames", "image_history_stride", "image_target_steps"):
+        assert getattr(cfg, name) == getattr(defaults, name), name
+    policy = ViperPolicy(cfg)
+    total = sum(p.numel() for p in policy.parameters())
+    assert abs(total - 34.3e6) / 34.3e6 < 0.01, total  # paper Table I: 34.30M
+    backbone = sum(p.numel() for p in policy.model.backbone.parameters())
+    assert 11.0e6 < backbone < 11.3e6
+
+
+def test_defaults_are_the_papers():
+    cfg = ViperConfig()
+    assert (cfg.horizon, cfg.n_action_steps, cfg.proprio_history) == (50, 1, 50)
+    assert cfg.image_history_offsets == [-40, -30, -20, -10, 0]
+    assert cfg.image_target_steps == (10, 20, 30, 40, 50)
+    assert (cfg.n_layers, cfg.dim_model, cfg.n_heads, cfg.dim_feedforward) == (7, 512, 8, 2048)
+    assert (cfg.feedforward_activation, cfg.dropout) == ("gelu", 0.1)
+    assert (cfg.state_loss_weight, cfg.image_loss_weight, cfg.action_loss_weight) == (0.05, 0.1, 1.0)
+    assert cfg.pretrained_backbone_weights is None and cfg.temporal_ensemble_coeff is None
+
+
+# ------------------------------------------------------------------------------ shapes / modes
+@pytest.mark.parametrize("kind", ["image", "env"])
+def test_forward_outputs_and_loss_terms(kind):
+    kw = {} if kind == "image" else {"image": None, "env_dim": 7}
+    policy = make_policy(**kw)
+    cfg = policy.config
+    batch = random_training_batch(cfg)
+    loss, info = policy.forward(batch)
+    assert loss.requires_grad and torch.isfinite(loss)
+    assert set(info) == {"loss", "action_l1", "state_l1", "extero_mse"}
+    expect = cfg.action_loss_weight * info["action_l1"] + cfg.state_loss_weight * info["state_l1"] \
+        + cfg.image_loss_weight * info["extero_mse"]
+    assert info["loss"] == pytest.approx(expect, rel=1e-5)
+    hist, extero, ref, valid = policy.training_inputs(batch)
+    out = policy.model(hist, extero, return_layers=True)
+    assert out["action"].shape == (2, cfg.horizon, 14)
+    assert out["state"].shape == (2, cfg.horizon, 14)
+    assert out["extero"].shape == ref["extero"].shape
+    assert out["state_layers"].shape == (cfg.n_layers, 2, cfg.horizon, 14)
+    torch.testing.assert_close(out["state_layers"][-1], out["state"])
+
+
+def test_single_arm_state_works_out_of_the_box():
+    policy = make_policy(state_dim=6)
+    assert policy.config.resolved_state_segments() == (5, 1)
+    loss, _ = policy.forward(random_training_batch(policy.config))
+    assert torch.isfinite(loss)
+    assert make_policy().config.resolved_state_segments() == (6, 1, 6, 1)
+    assert make_policy(state_dim=6, state_segments=(3, 3)).model.proprio_encoder.static.num_embeddings == 2
+
+
+def test_loss_is_masked_past_episode_end():
+    policy = make_policy()
+    batch = random_training_batch(policy.config)
+    batch[f"{ACTION}_is_pad"][:, 4:] = True
+    batch[f"{OBS_STATE}_is_pad"][:, -4:] = True
+    batch[f"{IMG}_is_pad"][:, -1] = True
+    _, info = policy.forward(batch)
+    changed = {k: v.clone() for k, v in batch.items()}
+    changed[ACTION][:, 4:] += 100.0  # padded entries must not matter
+    changed[OBS_STATE][:, -4:] += 100.0
+    changed[IMG][:, -1] += 100.0
+    _, info2 = policy.forward(changed)
+    assert info == pytest.approx(info2, rel=1e-5)
+
+
+def test_image_targets_are_detached_and_in_token_order():
+    policy = make_policy()
+    batch = random_training_batch(policy.config)
+    _, _, ref, _ = policy.training_inputs(batch)
+    assert not ref["extero"].requires_grad
+    # The prediction for target step k at (row, col) is aligned with the target of frame t+k at
+    # (row, col): recompute the target feature map of the first sparse target directly.
+    cfg = policy.config
+    f = cfg.image_history_frames
+    raw = policy.model.encode_images(batch[IMG][:, f])  # (B, C, h', w')
+    expect = torch.nn.functional.layer_norm(raw.flatten(-2).transpose(-1, -2), raw.shape[1:2])
+    torch.testing.assert_close(ref["extero"][:, 0, 0], expect)
+
+
+# ------------------------------------------------------------------------------ inference
+def test_forward_and_select_action_leave_batch_untouched():
+    policy = make_policy()
+    batch = random_training_batch(policy.config)
+    before = copy.deepcopy(batch)
+    policy.forward(batch)
+    assert_same_batch(before, batch)
+    obs = observation(policy.config, torch.Generator().manual_seed(1))
+    before = copy.deepcopy(obs)
+    policy.select_action(obs)
+    policy.select_action(obs)
+    assert_same_batch(before, obs)
+
+
+@pytest.mark.parametrize("mu", [1, 3])
+def test_replans_every_mu_steps_and_executes_first_mu_actions(mu):
+    policy = make_policy(n_action_steps=mu)
+    calls = []
+    policy.model.register_forward_hook(lambda m, args, out: calls.append(out["action"].clone()))
+    g = torch.Generator().manual_seed(0)
+    actions = [policy.select_action(observation(policy.config, g)) for _ in range(7)]
+    expected_calls = -(-7 // mu)
+    assert len(calls) == expected_calls
+    for step, action in enumerate(actions):
+        plan = calls[step // mu]
+        torch.testing.assert_close(action, plan[:, step % mu])
+
+
+def test_cached_features_equal_recomputation_from_scratch():
+    policy = make_policy().eval()
+    cfg = policy.config
+    g = torch.Generator().manual_seed(3)
+    observations = [observation(cfg, g) for _ in range(13)]
+    for obs in observations[:-1]:
+        policy.select_action(obs)
+    cached = policy.predict_action_chunk(observations[-1])
+
+    t = len(observations) - 1
+    clamp = lambda i: observations[max(0, i)]  # noqa: E731  (episode-start padding)
+    states = torch.stack([clamp(t - j)[OBS_STATE] for j in reversed(range(cfg.proprio_history))], 1)
+    frames = torch.stack([clamp(t + o)[IMG] for o in cfg.image_history_offsets], 1)  # (B, F, 3, h, w)
+    with torch.no_grad():
+        scratch = policy.model(states, policy.model.encode_images(frames).unsqueeze(1))["action"]
+    torch.testing.assert_close(cached, scratch)
+
+
+def test_reset_clears_history():
+    policy = make_policy().eval()
+    g = torch.Generator().manual_seed(4)
+    first = observation(policy.config, g)
+    a0 = policy.predict_action_chunk(first)
+    for _ in range(5):
+        policy.select_action(observation(policy.config, g))
+    policy.reset()
+    torch.testing.assert_close(policy.predict_action_chunk(first), a0)
+
+
+def test_temporal_ensembling_runs_and_differs_from_plain_mu1():
+    policy = make_policy(temporal_ensemble_coeff=0.01).eval()
+    plain = make_policy()
+    plain.load_state_dict(policy.state_dict())
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    ens = [policy.select_action(observation(policy.config, g1)) for _ in range(4)]
+    raw = [plain.select_action(observation(plain.config, g2)) for _ in range(4)]
+    torch.testing.assert_close(ens[0], raw[0])  # one chunk: nothing to average yet
+    assert not torch.allclose(ens[-1], raw[-1])
+
+
+# ------------------------------------------------------------------------------ training
+@pytest.mark.parametrize(("kind", "steps", "ratio"), [("env", 150, 0.2), ("image", 40, 0.8)])
+def test_tiny_overfit_loss_falls(kind, steps, ratio):
+    kw = {} if kind == "image" else {"image": None, "env_dim": 7}
+    policy = make_policy(seed=1, **kw)
+    policy.train()
+    batch = random_training_batch(policy.config, batch_size=4)
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    first = None
+    for _ in range(steps):
+        loss, info = policy.forward(batch)
+        first = first or info
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert info["loss"] < ratio * first["loss"]
+    assert info["action_l1"] < ratio * first["action_l1"]
+    assert info["extero_mse"] < ratio * first["extero_mse"]
+
+
+def test_backbone_stem_is_frozen_and_gets_its_own_lr():
+    policy = make_policy(optimizer_lr_backbone=3e-6)
+    frozen = [n for n, p in policy.model.backbone.named_parameters() if not p.requires_grad]
+    assert frozen and all(n.startswith(("body.conv1", "body.bn1", "body.layer1")) for n in frozen)
+    groups = policy.get_optim_params()
+    assert groups[1]["lr"] == 3e-6
+    assert sum(len(g["params"]) for g in groups) == sum(p.requires_grad for p in policy.parameters())
+    assert all(p.requires_grad for p in make_policy(freeze_backbone_stem=False).model.backbone.parameters())
+
+
+# ------------------------------------------------------------------------------ ablations (Table II)
+def test_ablation_actions_only_drops_state_and_image_predictions():
+    policy = make_policy(predict_states=False)
+    batch = random_training_batch(policy.config)
+    _, info = policy.forward(batch)
+    assert set(info) == {"loss", "action_l1"}
+    assert policy.model.state_head is None and policy.model.extero_head is None
+    out = policy.model(*policy.training_inputs(batch)[:2])
+    assert set(out) == {"action"}
+
+
+def test_ablation_horizon_one():
+    policy = make_policy(horizon=1, image_target_steps=(1,))
+    cfg = policy.config
+    assert cfg.action_delta_indices == [0]
+    assert cfg.state_observation_delta_indices[-1] == 1
+    batch = random_training_batch(cfg)
+    out = policy.model(*policy.training_inputs(batch)[:2])
+    assert out["action"].shape == (2, 1, 14) and out["state"].shape == (2, 1, 14)
+    assert policy.select_action(observation(cfg, torch.Generator().manual_seed(0))).shape == (2, 14)
+
+
+def _proprio_tokens(policy, x):
+    with torch.no_grad():
+        return policy.model.proprio_encoder(x)
+
+
+def test_ablation_soft_constraints_static_encoding():
+    on, off = make_policy(use_dynamic_encoding=False), make_policy(use_static_encoding=False,
+                                                                   use_dynamic_encoding=False)
+    enc = on.model.proprio_encoder
+    assert enc.segment_of_joint.tolist() == [0] * 6 + [1] + [2] * 6 + [3]
+    assert enc.static.weight.shape == (4, on.config.joint_embed_dim)
+    assert off.model.proprio_encoder.static is None
+    # Changing one segment's vector changes the tokens, and only through that segment's joints.
+    x = torch.randn(1, on.config.proprio_history, 14)
+    base = _proprio_tokens(on, x)
+    with torch.no_grad():
+        enc.static.weight[1] += 1.0  # left gripper
+        proj_in = enc.proj.weight.view(enc.proj.out_features, 14, -1)
+        expected_shift = proj_in[:, 6, :].sum(-1)  # joint 6 only
+    torch.testing.assert_close(_proprio_tokens(on, x) - base, expected_shift.expand_as(base))
+
+
+def test_ablation_soft_constraints_dynamic_encoding_couples_time_steps():
+    x = torch.randn(1, 10, 14)
+    bumped = x.clone()
+    bumped[0, 5, 3] += 1.0
+    off = make_policy(use_dynamic_encoding=False)
+    on = make_policy(use_dynamic_encoding=True)
+    delta_off = (_proprio_tokens(off, bumped) - _proprio_tokens(off, x)).abs().sum(-1)[0]
+    delta_on = (_proprio_tokens(on, bumped) - _proprio_tokens(on, x)).abs().sum(-1)[0]
+    assert delta_off.nonzero().flatten().tolist() == [5]  # one token per step, no coupling
+    assert delta_on.nonzero().flatten().tolist() == [4, 5, 6]  # 3x3 conv over time x joint
+    assert on.model.proprio_encoder.dynamic.groups == on.config.joint_embed_dim
+
+
+# ------------------------------------------------------------------------------ bad input
+def test_missing_state_feature_is_rejected():
+    cfg = small_config()
+    cfg.input_features.pop(OBS_STATE)
+    with pytest.raises(ValueError, match="observation.state"):
+        ViperPolicy(cfg)
+
+
+def test_missing_exteroceptive_feature_is_rejected():
+    with pytest.raises(ValueError, match="observation.environment_state"):
+        ViperPolicy(small_config(image=None))
+
+
+def test_missing_state_in_batch_names_the_key():
+    policy = make_policy()
+    obs = observation(policy.config, torch.Generator().manual_seed(0))
+    obs.pop(OBS_STATE)
+    with pytest.raises(KeyError, match="observation.state"):
+        policy.select_action(obs)
+
+
+def test_wrong_state_size_names_the_key():
+    policy = make_policy()
+    obs = observation(policy.config, torch.Generator().manual_seed(0))
+    obs[OBS_STATE] = torch.zeros(2, 13)
+    with pytest.raises(ValueError, match=r"observation.state.*\(2, 13\)"):
+        policy.select_action(obs)
+    batch = random_training_batch(policy.config)
+    batch[OBS_STATE] = batch[OBS_STATE][:, :, :13]
+    with pytest.raises(ValueError, match="observation.state"):
+        policy.forward(batch)
+
+
+def test_wrong_image_shape_names_the_key():
+    policy = make_policy()
+    obs = observation(policy.config, torch.Generator().manual_seed(0))
+    obs[IMG] = torch.zeros(2, 3, 32, 32)
+    with pytest.raises(ValueError, match=r"observation.images.top.*\(2, 3, 32, 32\)"):
+        policy.select_action(obs)
+
+
+def test_nan_in_state_names_the_key():
+    policy = make_policy()
+    obs = observation(policy.config, torch.Generator().manual_seed(0))
+    obs[OBS_STATE][0, 3] = float("nan")
+    with pytest.raises(ValueError, match="observation.state.*NaN"):
+        policy.select_action(obs)
+    batch = random_training_batch(policy.config)
+    batch[OBS_STATE][1, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match="observation.state.*NaN"):
+        policy.forward(batch)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"horizon": 0}, "horizon.*0"),
+        ({"n_action_steps": 9}, "n_action_steps.*9"),
+        ({"proprio_history": 5}, "proprio_history.*5"),
+        ({"image_target_steps": (4, 9)}, r"image_target_steps.*\(4, 9\)"),
+        ({"image_target_steps": (1, 2, 3, 4)}, "image_target_steps"),
+        ({"image_history_stride": 9}, "image_history_stride=9"),
+        ({"vision_backbone": "vgg16"}, "vgg16"),
+        ({"dim_model": 30}, "dim_model.*30"),
+        ({"feedforward_activation": "tanh"}, "tanh"),
+        ({"dropout": 1.5}, "1.5"),
+        ({"state_loss_weight": -1.0}, "state_loss_weight.*-1.0"),
+        ({"action_loss_weight": 0.0}, "action_loss_weight"),
+        ({"scheduler": "linear"}, "linear"),
+        ({"temporal_ensemble_coeff": 0.01, "n_action_steps": 2}, "temporal"),
+        ({"state_segments": (6, 1, 6)}, r"\(6, 1, 6\).*13.*14"),
+    ],
+)
+def test_invalid_config_values_are_named(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        ViperPolicy(small_config(**overrides))

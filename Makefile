@@ -7,15 +7,17 @@ export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: setup test bench clean-venv
+.PHONY: setup demo test bench clean-venv
 
 $(VENV)/.installed: pyproject.toml
-	@test -x $(PY) || $$(scripts/find_python.sh) -m venv $(VENV)
-	$(PY) -m pip install --upgrade pip
+	@test -x $(PY) || { py=$$(scripts/find_python.sh) && echo "creating $(VENV) with $$py" && $$py -m venv $(VENV); }
 	$(PY) -m pip install -e ".[test]"
 	@touch $@
 
 setup: $(VENV)/.installed
+
+demo: setup
+	scripts/demo.sh
 
 test: setup
 	$(PY) -m pytest tests

@@ -5,51 +5,22 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_policy_viper.configuration_viper import ViperConfig
+from lerobot_policy_viper.synthetic import TOP_CAMERA as IMG
+from lerobot_policy_viper.synthetic import make_synthetic_dataset
 
-IMG = "observation.images.top"
 H_IMG, W_IMG = 64, 96
 
 
-def make_tiny_dataset(root, n_episodes=3, length=40, state_dim=14, env_dim=7, use_videos=False, seed=0,
-                      with_images=True):
-    """A real LeRobotDataset: smooth state/action trajectories, small top images, env state."""
-    features = {
-        OBS_STATE: {"dtype": "float32", "shape": (state_dim,), "names": None},
-        OBS_ENV_STATE: {"dtype": "float32", "shape": (env_dim,), "names": None},
-        IMG: {"dtype": "video" if use_videos else "image", "shape": (H_IMG, W_IMG, 3),
-              "names": ["height", "width", "channels"]},
-        ACTION: {"dtype": "float32", "shape": (state_dim,), "names": None},
-    }
-    if not with_images:
-        features.pop(IMG)
-    ds = LeRobotDataset.create("local/tiny", fps=50, features=features, root=root, use_videos=use_videos)
-    rng = np.random.default_rng(seed)
-    for _ in range(n_episodes):
-        phase = rng.uniform(0, 2 * np.pi, state_dim)
-        for t in range(length):
-            state = np.sin(0.1 * t + phase).astype(np.float32)
-            img = np.zeros((H_IMG, W_IMG, 3), np.uint8)
-            img[:, : 1 + (t * 2) % W_IMG] = (rng.integers(0, 255, 3)).astype(np.uint8)
-            frame = {
-                OBS_STATE: state,
-                OBS_ENV_STATE: np.cos(0.05 * t + phase[:env_dim]).astype(np.float32),
-                ACTION: np.sin(0.1 * (t + 1) + phase).astype(np.float32),
-                "task": "tiny task",
-            }
-            if with_images:
-                frame[IMG] = img
-            ds.add_frame(frame)
-        ds.save_episode()
-    ds.finalize()
-    return ds
+def make_tiny_dataset(root, n_episodes=3, with_images=True):
+    """A real LeRobotDataset (repo id local/tiny): 40-frame episodes, 64x96 top images."""
+    return make_synthetic_dataset(root, repo_id="local/tiny", n_episodes=n_episodes,
+                                  image_size=(H_IMG, W_IMG) if with_images else None)
 
 
 @pytest.fixture(scope="session")

@@ -67,13 +67,23 @@ def test_compat_gives_per_modality_windows(tiny_dataset_root):
     meta = LeRobotDataset(repo_id="local/tiny", root=tiny_dataset_root).meta
     assert compat_lerobot.needs_patch("0.6.1") and not compat_lerobot.needs_patch("0.7.0")
     delta = resolve_delta_timestamps(cfg, meta)  # the patched function, as lerobot-train sees it
+    assert resolve_delta_timestamps is not compat_lerobot.lerobot_resolver()
     fps = meta.fps
     assert [round(t * fps) for t in delta[IMG]] == cfg.image_observation_delta_indices
     assert [round(t * fps) for t in delta[OBS_STATE]] == cfg.state_observation_delta_indices
     assert [round(t * fps) for t in delta[OBS_ENV_STATE]] == cfg.observation_delta_indices
     assert [round(t * fps) for t in delta[ACTION]] == cfg.action_delta_indices
-    original = resolve_delta_timestamps.original(cfg, meta)  # LeRobot 0.6.1's own
+    original = compat_lerobot.lerobot_resolver()(cfg, meta)  # LeRobot 0.6.1's own
     assert len(original[IMG]) == len(cfg.state_observation_delta_indices)
+
+
+def test_compat_leaves_other_policies_unchanged(tiny_dataset_root):
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    meta = LeRobotDataset(repo_id="local/tiny", root=tiny_dataset_root).meta
+    for cfg in (ACTConfig(device="cpu"), DiffusionConfig(device="cpu")):
+        assert compat_lerobot.resolve_delta_timestamps(cfg, meta) == compat_lerobot.lerobot_resolver()(cfg, meta)
 
 
 def test_dense_and_sparse_windows_give_the_same_loss(tiny_dataset_root):
@@ -84,7 +94,7 @@ def test_dense_and_sparse_windows_give_the_same_loss(tiny_dataset_root):
     pre, _ = make_viper_pre_post_processors(policy.config, meta.stats)
     losses = []
     for delta in (resolve_delta_timestamps(policy.config, meta),
-                  resolve_delta_timestamps.original(policy.config, meta)):
+                  compat_lerobot.lerobot_resolver()(policy.config, meta)):
         ds = LeRobotDataset(repo_id="local/tiny", root=tiny_dataset_root, delta_timestamps=delta)
         batch = pre(torch.utils.data.default_collate([ds[5], ds[47]]))
         losses.append(policy.forward(batch)[1])

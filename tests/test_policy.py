@@ -336,6 +336,8 @@ def test_nan_in_state_names_the_key():
         ({"image_target_steps": (1, 2, 3, 4)}, "image_target_steps"),
         ({"image_history_stride": 9}, "image_history_stride=9"),
         ({"vision_backbone": "vgg16"}, "vgg16"),
+        ({"pretrained_backbone_weights": "ResNet50_Weights.IMAGENET1K_V2"}, "ResNet50_Weights"),
+        ({"pretrained_backbone_weights": "imagenet"}, "'imagenet'"),
         ({"dim_model": 30}, "dim_model.*30"),
         ({"feedforward_activation": "tanh"}, "tanh"),
         ({"dropout": 1.5}, "1.5"),

@@ -72,12 +72,8 @@ def install(version: str | None = None) -> bool:
     return True
 
 
-def uninstall() -> None:
-    """Restore LeRobot's own resolver (used by benchmarks that measure both)."""
-    import lerobot.datasets
+def lerobot_resolver():
+    """LeRobot's own `resolve_delta_timestamps`, whether or not the patch is installed."""
     import lerobot.datasets.factory as factory
 
-    original = getattr(factory.resolve_delta_timestamps, "original", None)
-    if original is not None:
-        factory.resolve_delta_timestamps = original
-        lerobot.datasets.resolve_delta_timestamps = original
+    return getattr(factory.resolve_delta_timestamps, "original", factory.resolve_delta_timestamps)

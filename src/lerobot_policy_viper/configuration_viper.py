@@ -6,6 +6,8 @@ paper is silent, the authors' release (see the field's comment).
 
 from dataclasses import dataclass, field
 
+import torchvision
+
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.optim.schedulers import (
@@ -181,6 +183,18 @@ class ViperConfig(PreTrainedConfig):
             )
         if self.vision_backbone not in RESNET_BACKBONES:
             raise ValueError(f"`vision_backbone` must be one of {RESNET_BACKBONES}, got {self.vision_backbone!r}.")
+        if self.pretrained_backbone_weights is not None:
+            prefix = f"ResNet{self.vision_backbone.removeprefix('resnet')}_Weights."
+            try:
+                torchvision.models.get_weight(self.pretrained_backbone_weights)
+                known = self.pretrained_backbone_weights.startswith(prefix)
+            except (ValueError, KeyError, AttributeError):
+                known = False
+            if not known:
+                raise ValueError(
+                    f"`pretrained_backbone_weights` must name torchvision weights of {self.vision_backbone} "
+                    f"(e.g. '{prefix}IMAGENET1K_V1') or be None, got {self.pretrained_backbone_weights!r}."
+                )
         if self.dim_model % self.n_heads:
             raise ValueError(
                 f"`dim_model` ({self.dim_model}) must be divisible by `n_heads` ({self.n_heads})."

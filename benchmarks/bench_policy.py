@@ -1,0 +1,156 @@
+"""Parameter counts, train step time and inference ms per action: Viper vs LeRobot's ACT.
+
+Both policies see the same image size and batch in the same run (timings on a shared machine
+are noisy: compare the ratios). Usage:
+
+    .venv/bin/python benchmarks/bench_policy.py [--presets paper cpu] [--out benchmarks/results/policy.json]
+"""
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.act.configuration_act import ACTConfig
+from lerobot.policies.act.modeling_act import ACTPolicy
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+from lerobot_policy_viper.configuration_viper import ViperConfig
+from lerobot_policy_viper.modeling_viper import ViperPolicy
+
+CAMERA = f"{OBS_IMAGES}.top"
+# name -> (image (h, w), batch, Viper overrides, ACT overrides)
+PRESETS = {
+    "paper": ((480, 640), 2, {}, {}),  # Viper's paper settings; ACT's LeRobot defaults
+    "cpu": ((96, 128), 8,
+            {"dim_model": 256, "n_heads": 8, "dim_feedforward": 1024, "n_layers": 4, "joint_embed_dim": 32},
+            {"dim_model": 256, "n_heads": 8, "dim_feedforward": 1024, "n_encoder_layers": 2}),
+}
+
+
+def features(h, w):
+    inputs = {OBS_STATE: PolicyFeature(FeatureType.STATE, (14,)), CAMERA: PolicyFeature(FeatureType.VISUAL, (3, h, w))}
+    return inputs, {ACTION: PolicyFeature(FeatureType.ACTION, (14,))}
+
+
+def make(kind, image, overrides):
+    inputs, outputs = features(*image)
+    if kind == "viper":
+        return ViperPolicy(ViperConfig(input_features=inputs, output_features=outputs, device="cpu", **overrides))
+    return ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device="cpu",
+                               pretrained_backbone_weights=None, **overrides))
+
+
+def train_batch(policy, batch_size, image):
+    cfg, g = policy.config, torch.Generator().manual_seed(0)
+    if isinstance(policy, ViperPolicy):
+        t_state, t_img, n_act = len(cfg.state_observation_delta_indices), len(cfg.image_observation_delta_indices), cfg.horizon
+    else:
+        t_state, t_img, n_act = None, None, cfg.chunk_size
+    def window(t, *shape):
+        return torch.randn(batch_size, *((t,) if t else ()), *shape, generator=g)
+    batch = {OBS_STATE: window(t_state, 14), CAMERA: window(t_img, 3, *image), ACTION: window(n_act, 14),
+             f"{ACTION}_is_pad": torch.zeros(batch_size, n_act, dtype=torch.bool)}
+    if t_state:
+        batch[f"{OBS_STATE}_is_pad"] = torch.zeros(batch_size, t_state, dtype=torch.bool)
+        batch[f"{CAMERA}_is_pad"] = torch.zeros(batch_size, t_img, dtype=torch.bool)
+    return batch
+
+
+def time_train_step(policy, batch, repeats):
+    policy.train()
+    opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-5)
+    times = []
+    for i in range(repeats + 1):
+        start = time.perf_counter()
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if i:  # first step is warm-up
+            times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+@torch.no_grad()
+def time_inference(policy, image, steps):
+    """Median ms per select_action call over `steps` env steps (one env, current frame only)."""
+    policy.eval()
+    policy.reset()
+    g = torch.Generator().manual_seed(1)
+    times = []
+    for i in range(steps + 1):
+        obs = {OBS_STATE: torch.randn(1, 14, generator=g), CAMERA: torch.rand(1, 3, *image, generator=g)}
+        start = time.perf_counter()
+        policy.select_action(obs)
+        if i:
+            times.append(time.perf_counter() - start)
+    return 1000 * statistics.median(times), 1000 * statistics.mean(times)
+
+
+@torch.no_grad()
+def time_inference_without_cache(policy, image, steps):
+    """Median ms per action when every re-plan runs the backbone on all F history frames (the
+    authors' release does this); the plugin's cache runs it on the new frame only."""
+    policy.eval()
+    cfg, g = policy.config, torch.Generator().manual_seed(1)
+    times = []
+    for i in range(steps + 1):
+        states = torch.randn(1, cfg.proprio_history, 14, generator=g)
+        frames = torch.rand(1, 1, cfg.image_history_frames, 3, *image, generator=g)
+        start = time.perf_counter()
+        policy.model(states, policy.model.encode_images(frames))
+        if i:
+            times.append(time.perf_counter() - start)
+    return 1000 * statistics.median(times)
+
+
+def bench(name, kind, policy, batch_size, image, train_repeats, infer_steps):
+    params = sum(p.numel() for p in policy.parameters())
+    step_s = time_train_step(policy, train_batch(policy, batch_size, image), train_repeats)
+    row = {"preset": name, "policy": kind, "image": list(image), "batch": batch_size,
+           "params_M": round(params / 1e6, 2), "train_step_s": round(step_s, 3)}
+    if kind == "viper":
+        med, mean = time_inference(policy, image, infer_steps)
+        row.update(ms_per_action=round(med, 1), mu=policy.config.n_action_steps,
+                   ms_per_action_no_feature_cache=round(time_inference_without_cache(policy, image, infer_steps // 2), 1))
+    else:
+        chunk_cfg = policy.config
+        n = chunk_cfg.n_action_steps
+        chunk_cfg.n_action_steps = 1  # one query per step: the ms a mu=1 / ensembled ACT pays per action
+        policy.reset()
+        med, _ = time_inference(policy, image, infer_steps)
+        chunk_cfg.n_action_steps = n
+        policy.reset()
+        _, amortised = time_inference(policy, image, max(infer_steps, n))
+        row.update(ms_per_query=round(med, 1), ms_per_action_chunked=round(amortised, 2), n_action_steps=n)
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))
+    ap.add_argument("--train-repeats", type=int, default=3)
+    ap.add_argument("--infer-steps", type=int, default=20)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/policy.json"))
+    args = ap.parse_args()
+    rows = []
+    for name in args.presets:
+        image, batch_size, viper_kw, act_kw = PRESETS[name]
+        for kind, kw in (("viper", viper_kw), ("act", act_kw)):
+            torch.manual_seed(0)
+            rows.append(bench(name, kind, make(kind, image, kw), batch_size, image, args.train_repeats, args.infer_steps))
+    result = {"machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
+              "torch": torch.__version__, "cuda": torch.cuda.is_available(), "rows": rows}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+"""A synthetic LeRobotDataset (no simulator): smooth joint trajectories, a top camera whose
+textured picture moves with time (so video and PNG codecs do real work), and an environment state. For smoke tests and benchmarks only; the
+task suite's recorder makes the real demonstrations."""
+
+from pathlib import Path
+
+import numpy as np
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+
+TOP_CAMERA = f"{OBS_IMAGES}.top"
+
+
+def make_synthetic_dataset(
+    root: str | Path,
+    repo_id: str = "local/synthetic",
+    n_episodes: int = 3,
+    length: int = 40,
+    state_dim: int = 14,
+    env_dim: int = 7,
+    image_size: tuple[int, int] | None = (64, 96),
+    use_videos: bool = False,
+    fps: int = 50,
+    seed: int = 0,
+) -> LeRobotDataset:
+    """Write and finalise a dataset at `root` (which must not exist); `image_size=None` omits the camera."""
+    features = {
+        OBS_STATE: {"dtype": "float32", "shape": (state_dim,), "names": None},
+        OBS_ENV_STATE: {"dtype": "float32", "shape": (env_dim,), "names": None},
+        ACTION: {"dtype": "float32", "shape": (state_dim,), "names": None},
+    }
+    if image_size is not None:
+        features[TOP_CAMERA] = {"dtype": "video" if use_videos else "image", "shape": (*image_size, 3),
+                                "names": ["height", "width", "channels"]}
+    ds = LeRobotDataset.create(repo_id, fps=fps, features=features, root=root, use_videos=use_videos)
+    rng = np.random.default_rng(seed)
+    for _ in range(n_episodes):
+        phase = rng.uniform(0, 2 * np.pi, state_dim)
+        colour = rng.uniform(0.5, 1.0, 3)
+        for t in range(length):
+            frame = {
+                OBS_STATE: np.sin(0.1 * t + phase).astype(np.float32),
+                OBS_ENV_STATE: np.cos(0.05 * t + phase[:env_dim]).astype(np.float32),
+                ACTION: np.sin(0.1 * (t + 1) + phase).astype(np.float32),
+                "task": "synthetic task",
+            }
+            if image_size is not None:
+                frame[TOP_CAMERA] = _texture(image_size, t, colour, rng)
+            ds.add_frame(frame)
+        ds.save_episode()
+    ds.finalize()
+    return ds
+
+
+def _texture(size: tuple[int, int], t: int, colour: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Moving stripes plus sensor-like noise, (h, w, 3) uint8."""
+    y, x = np.mgrid[: size[0], : size[1]]
+    base = 0.5 + 0.25 * np.sin(x / 7.0 + t / 5.0) + 0.25 * np.cos(y / 9.0 - t / 7.0)
+    img = base[..., None] * colour * 230 + rng.integers(0, 20, (*size, 3))
+    return img.clip(0, 255).astype(np.uint8)

@@ -1,0 +1,130 @@
+"""`AlohaTaskEnv`: a gymnasium environment around one task and its simulator.
+
+Observations (`obs_type`):
+  - "pixels_agent_pos" (gym-aloha's layout): {"pixels": {camera: (h, w, 3) uint8}, "agent_pos": (14,)}
+  - "state": {"agent_pos": (14,), "environment_state": (7 * n_objects,)}; nothing is rendered
+  - "all": both, for recording datasets
+Actions: 14 absolute joint targets with normalised grippers, as gym-aloha.
+"""
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from .scenes import build_model
+from .simulator import RENDER_PROFILES, AlohaSimulator
+from .tasks import MAX_REWARD, Task, get_task
+
+OBS_TYPES = ("pixels_agent_pos", "state", "all")
+ACTION_DIM = 14
+
+
+class AlohaTaskEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(
+        self,
+        task: str = "TransferCube-v0",
+        obs_type: str = "pixels_agent_pos",
+        observation_height: int = 480,
+        observation_width: int = 640,
+        cameras: tuple[str, ...] = ("top",),
+        render_profile: str = "faithful",
+        render_mode: str = "rgb_array",
+        visualization_height: int = 480,
+        visualization_width: int = 640,
+    ):
+        super().__init__()
+        if obs_type not in OBS_TYPES:
+            raise ValueError(f"Unknown obs_type {obs_type!r}; valid: {OBS_TYPES}.")
+        if render_profile not in RENDER_PROFILES:
+            raise ValueError(f"Unknown render_profile {render_profile!r}; valid: {RENDER_PROFILES}.")
+        if render_mode != "rgb_array":
+            raise ValueError(f"Only render_mode='rgb_array' is supported, got {render_mode!r}.")
+        for name, value in (("observation_height", observation_height), ("observation_width", observation_width)):
+            if not isinstance(value, int) or value < 8:
+                raise ValueError(f"`{name}` must be an integer >= 8, got {value!r}.")
+        self._kwargs = dict(task=task, obs_type=obs_type, observation_height=observation_height,
+                            observation_width=observation_width, cameras=tuple(cameras),
+                            render_profile=render_profile, render_mode=render_mode,
+                            visualization_height=visualization_height, visualization_width=visualization_width)
+        self.task: Task = get_task(task)
+        self.obs_type, self.cameras, self.render_mode = obs_type, tuple(cameras), render_mode
+        self.image_size = (observation_height, observation_width)
+        self.visualization_size = (visualization_height, visualization_width)
+        self.render_profile = render_profile
+        self.sim = AlohaSimulator(build_model(self.task.scene, end_effector=False), render_profile)
+        unknown = [c for c in self.cameras if c not in {self.sim.model.camera(i).name for i in range(self.sim.model.ncam)}]
+        if unknown:
+            raise ValueError(f"Unknown cameras {unknown}.")
+
+        obs = {"agent_pos": spaces.Box(-1000.0, 1000.0, (ACTION_DIM,), np.float64)}
+        if obs_type in ("pixels_agent_pos", "all"):
+            obs["pixels"] = spaces.Dict(
+                {c: spaces.Box(0, 255, (*self.image_size, 3), np.uint8) for c in self.cameras})
+        if obs_type in ("state", "all"):
+            obs["environment_state"] = spaces.Box(-1000.0, 1000.0, (self.task.env_state_dim,), np.float64)
+        self.observation_space = spaces.Dict(obs)
+        self.action_space = self._action_space(self.sim.model)
+
+    @staticmethod
+    def _action_space(model: mujoco.MjModel) -> spaces.Box:
+        """Arm targets within the position actuators' ranges; grippers normalised to [0, 1]."""
+        arm = model.actuator_ctrlrange[[0, 1, 2, 3, 4, 5]]
+        low = np.concatenate([arm[:, 0], [0.0], arm[:, 0], [0.0]])
+        high = np.concatenate([arm[:, 1], [1.0], arm[:, 1], [1.0]])
+        return spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+
+    # ---- gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Seeded reset over the task's pose ranges; `options={"object_qpos": array}` sets the poses."""
+        super().reset(seed=seed)
+        object_qpos = (options or {}).get("object_qpos")
+        if object_qpos is None:
+            object_qpos = self.task.sample_object_qpos(self.np_random)
+        object_qpos = np.asarray(object_qpos, dtype=np.float64)
+        if object_qpos.shape != (self.task.env_state_dim,):
+            raise ValueError(
+                f"options['object_qpos'] must have shape ({self.task.env_state_dim},), got {object_qpos.shape}.")
+        self.sim.reset(object_qpos)
+        return self._observation(), {"is_success": False, "object_qpos": object_qpos.copy()}
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}.")
+        if not np.isfinite(action).all():
+            raise ValueError(f"action contains NaN or infinite values: {action}.")
+        self.sim.step(action)
+        reward = self.task.reward(self.sim)
+        success = reward == MAX_REWARD
+        return self._observation(), float(reward), success, False, {"is_success": success}
+
+    def render(self) -> np.ndarray:
+        return self.sim.render(self.cameras[0], *self.visualization_size)
+
+    def close(self):
+        self.sim.close()
+
+    def _observation(self) -> dict:
+        obs = {"agent_pos": self.sim.agent_pos}
+        if "pixels" in self.observation_space.spaces:
+            obs["pixels"] = {c: self.sim.render(c, *self.image_size) for c in self.cameras}
+        if "environment_state" in self.observation_space.spaces:
+            obs["environment_state"] = self.sim.object_qpos
+        return obs
+
+    # ---- pickling: rebuild the simulator, keep the physics state and the random generator
+    def __getstate__(self):
+        d = self.sim.data
+        return {"kwargs": self._kwargs, "np_random": self._np_random,
+                "physics": (d.qpos.copy(), d.qvel.copy(), d.ctrl.copy(), d.act.copy(), d.time)}
+
+    def __setstate__(self, state):
+        self.__init__(**state["kwargs"])
+        self._np_random = state["np_random"]
+        qpos, qvel, ctrl, act, time = state["physics"]
+        d = self.sim.data
+        d.qpos[:], d.qvel[:], d.ctrl[:], d.act[:], d.time = qpos, qvel, ctrl, act, time
+        mujoco.mj_forward(self.sim.model, d)

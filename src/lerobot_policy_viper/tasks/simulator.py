@@ -1,0 +1,119 @@
+"""The simulator wrapper: one MuJoCo scene of two ViperX arms at 50 Hz, with joint control (the
+environment) or mocap control (the scripted demonstrations), contacts and rendering."""
+
+import mujoco
+import numpy as np
+from gym_aloha.constants import (
+    DT,
+    PUPPET_GRIPPER_POSITION_CLOSE,
+    START_ARM_POSE,
+    normalize_puppet_gripper_position,
+    unnormalize_puppet_gripper_position,
+)
+
+from .scenes import N_ROBOT_QPOS
+
+RENDER_PROFILES = ("faithful", "fast")
+# gym-aloha's initial mocap poses of the end-effector scenes (left, right).
+MOCAP_START = (np.array([-0.31718881, 0.5, 0.29525084, 1, 0, 0, 0]),
+               np.array([0.31718881, 0.49999888, 0.29525084, 1, 0, 0, 0]))
+
+
+def apply_render_profile(model: mujoco.MjModel, profile: str) -> None:
+    """`faithful`: the scene's own look (4096 shadow map, 4x multisampling, as gym-aloha renders);
+    `fast`: no shadow map and no multisampling (the software rasteriser's main costs)."""
+    if profile not in RENDER_PROFILES:
+        raise ValueError(f"Unknown render profile {profile!r}; valid: {RENDER_PROFILES}.")
+    if profile == "fast":
+        model.vis.quality.shadowsize = 0
+        model.vis.quality.offsamples = 0
+
+
+class AlohaSimulator:
+    """MjModel + MjData of one scene; `step` advances one 50 Hz control step (10 physics steps).
+
+    Joint scenes take 14 targets [left arm 6, left gripper (0 closed..1 open), right arm 6, right
+    gripper]; end-effector scenes take [left xyz+quat, left gripper, right xyz+quat, right gripper].
+    """
+
+    def __init__(self, model: mujoco.MjModel, render_profile: str = "faithful"):
+        apply_render_profile(model, render_profile)
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.end_effector = model.nmocap == 2
+        self.n_substeps = round(DT / model.opt.timestep)
+        self._geom_names = [model.geom(i).name for i in range(model.ngeom)]
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+
+    # ---- state
+    def reset(self, object_qpos: np.ndarray) -> None:
+        """Robot at gym-aloha's start pose, objects at `object_qpos` (7 per free body)."""
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:N_ROBOT_QPOS] = START_ARM_POSE
+        self.data.qpos[N_ROBOT_QPOS:] = object_qpos
+        if self.end_effector:
+            for i, pose in enumerate(MOCAP_START):
+                self.data.mocap_pos[i], self.data.mocap_quat[i] = pose[:3], pose[3:]
+            g = PUPPET_GRIPPER_POSITION_CLOSE
+            self.data.ctrl[:] = [g, -g, g, -g]
+        else:
+            self.data.ctrl[:] = START_ARM_POSE
+        mujoco.mj_forward(self.model, self.data)
+
+    def step(self, action: np.ndarray) -> None:
+        self.data.ctrl[:] = self._mocap_ctrl(action) if self.end_effector else self._joint_ctrl(action)
+        mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+
+    @staticmethod
+    def _joint_ctrl(a: np.ndarray) -> np.ndarray:
+        gl, gr = unnormalize_puppet_gripper_position(a[6]), unnormalize_puppet_gripper_position(a[13])
+        return np.concatenate([a[:6], [gl, -gl], a[7:13], [gr, -gr]])
+
+    def _mocap_ctrl(self, a: np.ndarray) -> np.ndarray:
+        for i, pose in enumerate((a[:7], a[8:15])):
+            self.data.mocap_pos[i], self.data.mocap_quat[i] = pose[:3], pose[3:]
+        gl, gr = unnormalize_puppet_gripper_position(a[7]), unnormalize_puppet_gripper_position(a[15])
+        return np.array([gl, -gl, gr, -gr])
+
+    @property
+    def agent_pos(self) -> np.ndarray:
+        """[left arm 6, left gripper (normalised), right arm 6, right gripper] from qpos."""
+        q = self.data.qpos
+        return np.concatenate([q[:6], [normalize_puppet_gripper_position(q[6])],
+                               q[8:14], [normalize_puppet_gripper_position(q[14])]])
+
+    @property
+    def object_qpos(self) -> np.ndarray:
+        """Poses of the free bodies (xyz + quaternion each), the environment state."""
+        return self.data.qpos[N_ROBOT_QPOS:].copy()
+
+    def mocap_pose(self, i: int) -> np.ndarray:
+        return np.concatenate([self.data.mocap_pos[i], self.data.mocap_quat[i]])
+
+    def body_pos(self, name: str) -> np.ndarray:
+        return self.data.body(name).xpos.copy()
+
+    def contacts(self) -> set[frozenset[str]]:
+        """Geom-name pairs in contact, order-insensitive."""
+        names = self._geom_names
+        return {frozenset((names[c.geom1], names[c.geom2])) for c in self.data.contact[: self.data.ncon]}
+
+    # ---- rendering
+    def render(self, camera: str, height: int, width: int) -> np.ndarray:
+        """(height, width, 3) uint8 frame of `camera`; one renderer per size, made on first use."""
+        renderer = self._renderers.get((height, width))
+        if renderer is None:
+            vis = self.model.vis.global_
+            vis.offwidth, vis.offheight = max(vis.offwidth, width), max(vis.offheight, height)
+            renderer = self._renderers[(height, width)] = mujoco.Renderer(self.model, height, width)
+        renderer.update_scene(self.data, camera=camera)
+        return renderer.render()
+
+    @property
+    def renders(self) -> bool:
+        return bool(self._renderers)
+
+    def close(self) -> None:
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()

@@ -15,7 +15,7 @@ from ..tasks.env import AlohaTaskEnv
 from ..tasks.scenes import build_model
 from ..tasks.simulator import AlohaSimulator
 from ..tasks.tasks import MAX_REWARD, get_task
-from .scripted import EPISODE_STEPS, SCRIPTS
+from .scripted import EPISODE_STEPS, scripted_demo
 
 
 @dataclass
@@ -41,16 +41,17 @@ def scripted_joint_trajectory(task_name: str, object_qpos: np.ndarray, steps: in
     task = get_task(task_name)
     sim = AlohaSimulator(build_model(task.scene, end_effector=True), render_profile="fast")
     sim.reset(object_qpos)
-    policy = SCRIPTS[task.name](sim.mocap_pose(0), sim.mocap_pose(1), object_qpos)
+    policy = scripted_demo(task.name, sim.mocap_pose(0), sim.mocap_pose(1), object_qpos)
     joints, best = [sim.agent_pos], 0
+    first = policy(0, object_qpos)
     for t in range(steps):
-        action = policy(t)
+        action = policy(t, sim.object_qpos)
         sim.step(action)
         q = sim.agent_pos
         q[6], q[13] = action[7], action[15]  # normalised commanded grippers
         joints.append(q)
         best = max(best, task.reward(sim))
-    joints[0][6], joints[0][13] = policy(0)[7], policy(0)[15]
+    joints[0][6], joints[0][13] = first[7], first[15]
     return np.stack(joints), best
 
 

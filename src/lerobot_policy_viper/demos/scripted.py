@@ -12,6 +12,7 @@ import mujoco
 import numpy as np
 
 EPISODE_STEPS = 400
+ARM_BASE_XY = {"left": np.array([-0.469, 0.5]), "right": np.array([0.469, 0.5])}
 
 
 @dataclass(frozen=True)
@@ -64,9 +65,13 @@ def _start(pose: np.ndarray) -> Waypoint:
     return _wp(0, pose[:3], pose[3:], 0)
 
 
-def _grasp_quats(init_left: np.ndarray, init_right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Grasp orientations: initial orientation rotated +60 deg (left) / -60 deg (right) about y."""
-    return rotate(init_left[3:], [0, 1, 0], 60), rotate(init_right[3:], [0, 1, 0], -60)
+def _grasp_quats(init_left: np.ndarray, init_right: np.ndarray, pitch: float = 60) -> tuple[np.ndarray, np.ndarray]:
+    """Grasp orientations: initial orientation rotated +pitch (left) / -pitch (right) about y.
+
+    60 deg is ACT's; Stack Cube and Cube Storage use 70 deg, which reaches objects near the arms'
+    bases (x = -+0.2) and the far corners of the ranges (EE-pass success 36/40 -> 39/40 on Stack Cube).
+    """
+    return rotate(init_left[3:], [0, 1, 0], pitch), rotate(init_right[3:], [0, 1, 0], -pitch)
 
 
 def transfer_cube_waypoints(init_left, init_right, objects) -> WaypointPolicy:
@@ -92,32 +97,61 @@ def transfer_cube_waypoints(init_left, init_right, objects) -> WaypointPolicy:
     return WaypointPolicy(left, right)
 
 
-def insertion_waypoints(init_left, init_right, objects) -> WaypointPolicy:
+def facing(quat: np.ndarray, target_xyz: np.ndarray, arm: str) -> np.ndarray:
+    """`quat` turned about the world z axis so the gripper faces `target_xyz` from the arm's base."""
+    d = target_xyz[:2] - ARM_BASE_XY[arm]
+    yaw = np.degrees(np.arctan2(d[1], d[0] if arm == "left" else -d[0]))
+    r, out = np.zeros(4), np.zeros(4)
+    mujoco.mju_axisAngle2Quat(r, np.array([0.0, 0.0, 1.0]), np.deg2rad(yaw if arm == "left" else -yaw))
+    mujoco.mju_mulQuat(out, r, np.asarray(quat, dtype=np.float64))
+    return out
+
+
+def insertion_waypoints(init_left, init_right, objects, placed=None) -> WaypointPolicy:
+    """ACT's insertion schedule with this project's tuning (ACT's waypoints succeed 0/20 here):
+
+    - both grippers pitch 75 deg and turn to face their object from the arm's base while grasping
+      (the thin peg and socket near the range corners are missed otherwise), and turn back to
+      face each other for the meet;
+    - closed-loop alignment: once both objects are held facing each other (`placed`, observed at
+      the re-planning step), the right arm corrects the peg's height and depth by the measured
+      peg-socket offset, and both push in further than ACT's +-0.05 (with grasps near the
+      objects' centres the peg's tip only just reaches the pin there).
+    """
     peg, socket = objects[:3], objects[7:10]
     meet = np.array([0, 0.5, 0.15])
     lift_right = 0.00715
-    q_left, q_right = _grasp_quats(init_left, init_right)
+    down = np.array([0, 0, -0.03])
+    offset = np.zeros(3) if placed is None else np.array([0, *(placed[8:10] - placed[1:3])])
+    q_left, q_right = _grasp_quats(init_left, init_right, pitch=75)
+    grasp_left, grasp_right = facing(q_left, socket, "left"), facing(q_right, peg, "right")
     left = [_start(init_left),
-            _wp(120, socket + [0, 0, 0.08], q_left, 1),
-            _wp(170, socket + [0, 0, -0.03], q_left, 1),
-            _wp(220, socket + [0, 0, -0.03], q_left, 0),
+            _wp(120, socket + [0, 0, 0.08], grasp_left, 1),
+            _wp(170, socket + down, grasp_left, 1),
+            _wp(220, socket + down, grasp_left, 0),
             _wp(285, meet + [-0.1, 0, 0], q_left, 0),
             _wp(340, meet + [-0.05, 0, 0], q_left, 0),
-            _wp(400, meet + [-0.05, 0, 0], q_left, 0)]
+            _wp(380, meet + [-0.03, 0, 0], q_left, 0),
+            _wp(400, meet + [-0.03, 0, 0], q_left, 0)]
     right = [_start(init_right),
-             _wp(120, peg + [0, 0, 0.08], q_right, 1),
-             _wp(170, peg + [0, 0, -0.03], q_right, 1),
-             _wp(220, peg + [0, 0, -0.03], q_right, 0),
+             _wp(120, peg + [0, 0, 0.08], grasp_right, 1),
+             _wp(170, peg + down, grasp_right, 1),
+             _wp(220, peg + down, grasp_right, 0),
              _wp(285, meet + [0.1, 0, lift_right], q_right, 0),
-             _wp(340, meet + [0.05, 0, lift_right], q_right, 0),
-             _wp(400, meet + [0.05, 0, lift_right], q_right, 0)]
+             _wp(300, meet + [0.1, 0, lift_right] + offset, q_right, 0),
+             _wp(340, meet + [0.05, 0, lift_right] + offset, q_right, 0),
+             _wp(380, meet + [0.02, 0, lift_right] + offset, q_right, 0),
+             _wp(400, meet + [0.02, 0, lift_right] + offset, q_right, 0)]
     return WaypointPolicy(left, right)
 
 
-def stack_cube_waypoints(init_left, init_right, objects) -> WaypointPolicy:
+def stack_cube_waypoints(init_left, init_right, objects, placed=None) -> WaypointPolicy:
+    """`placed`: object poses once the left arm has put the blue cube down; the red cube is then
+    stacked where the blue one actually is (the centre, until observed)."""
     red, blue = objects[:3], objects[7:10]
     centre = np.array([0, 0.5, 0.05])
-    q_left, q_right = _grasp_quats(init_left, init_right)
+    target = centre if placed is None else np.array([placed[7], placed[8], centre[2]])
+    q_left, q_right = _grasp_quats(init_left, init_right, pitch=70)
     left = [_start(init_left),
             _wp(90, blue + [0, 0, 0.08], q_left, 1),
             _wp(140, blue + [0, 0, -0.015], q_left, 1),
@@ -134,18 +168,21 @@ def stack_cube_waypoints(init_left, init_right, objects) -> WaypointPolicy:
              _wp(170, red + [0, 0, -0.015], q_right, 0),
              _wp(200, wait, q_right, 0),
              _wp(270, wait, q_right, 0),
-             _wp(320, centre + [0, 0, 0.1], q_right, 0),
-             _wp(360, centre + [0, 0, 0.05], q_right, 0),
-             _wp(370, centre + [0, 0, 0.05], q_right, 1),
-             _wp(400, centre + [0.15, 0, 0.15], q_right, 1)]
+             _wp(320, target + [0, 0, 0.1], q_right, 0),
+             _wp(360, target + [0, 0, 0.05], q_right, 0),
+             _wp(370, target + [0, 0, 0.05], q_right, 1),
+             _wp(400, target + [0.15, 0, 0.15], q_right, 1)]
     return WaypointPolicy(left, right)
 
 
-def cube_storage_waypoints(init_left, init_right, objects) -> WaypointPolicy:
+def cube_storage_waypoints(init_left, init_right, objects, placed=None) -> WaypointPolicy:
+    """`placed`: object poses once the left arm has let go of the container; the cube is then
+    dropped where the container actually is (the centre, until observed)."""
     cube, container = objects[:3], objects[7:10]
     centre = np.array([0, 0.5, 0.1])
+    target = centre if placed is None else np.array([placed[7], placed[8], centre[2]])
     wall = np.array([0, -0.06, 0])  # the left gripper takes the container's near wall
-    q_left, q_right = _grasp_quats(init_left, init_right)
+    q_left, q_right = _grasp_quats(init_left, init_right, pitch=70)
     half_open = 0.7
     left = [_start(init_left),
             _wp(90, container + wall + [0, 0, 0.15], q_left, half_open),
@@ -163,16 +200,37 @@ def cube_storage_waypoints(init_left, init_right, objects) -> WaypointPolicy:
              _wp(170, cube + [0, 0, -0.015], q_right, 0),
              _wp(200, wait, q_right, 0),
              _wp(270, wait, q_right, 0),
-             _wp(320, centre + [0, 0, 0.05], q_right, 0),
-             _wp(360, centre + [0, 0, 0.02], q_right, 0),
-             _wp(370, centre + [0, 0, 0.02], q_right, 1),
-             _wp(400, centre + [0.15, 0, 0.15], q_right, 1)]
+             _wp(320, target + [0, 0, 0.05], q_right, 0),
+             _wp(360, target + [0, 0, 0.02], q_right, 0),
+             _wp(370, target + [0, 0, 0.02], q_right, 1),
+             _wp(400, target + [0.15, 0, 0.15], q_right, 1)]
     return WaypointPolicy(left, right)
 
 
+class ScriptedDemo:
+    """The scripted policy of one task. Open loop from the initial object poses, except that a
+    task may re-plan its remaining waypoints once, at `replan_at`, from the object poses then."""
+
+    def __init__(self, builder, init_left, init_right, objects, replan_at: int | None = None):
+        self._build = lambda placed=None: builder(init_left, init_right, objects, *([] if placed is None else [placed]))
+        self.policy = self._build()
+        self.replan_at = replan_at
+
+    def __call__(self, t: int, object_qpos: np.ndarray) -> np.ndarray:
+        if t == self.replan_at:
+            self.policy = self._build(object_qpos)
+        return self.policy(t)
+
+
+# task -> (waypoint builder, re-planning step or None)
 SCRIPTS = {
-    "TransferCube-v0": transfer_cube_waypoints,
-    "Insertion-v0": insertion_waypoints,
-    "StackCube-v0": stack_cube_waypoints,
-    "CubeStorage-v0": cube_storage_waypoints,
+    "TransferCube-v0": (transfer_cube_waypoints, None),
+    "Insertion-v0": (insertion_waypoints, 286),
+    "StackCube-v0": (stack_cube_waypoints, 280),
+    "CubeStorage-v0": (cube_storage_waypoints, 280),
 }
+
+
+def scripted_demo(task_name: str, init_left, init_right, objects) -> ScriptedDemo:
+    builder, replan_at = SCRIPTS[task_name]
+    return ScriptedDemo(builder, init_left, init_right, objects, replan_at)

@@ -115,16 +115,11 @@ class AlohaTaskEnv(gym.Env):
             obs["environment_state"] = self.sim.object_qpos
         return obs
 
-    # ---- pickling: rebuild the simulator, keep the physics state and the random generator
+    # ---- pickling: rebuild the simulator, keep the full physics state and the random generator
     def __getstate__(self):
-        d = self.sim.data
-        return {"kwargs": self._kwargs, "np_random": self._np_random,
-                "physics": (d.qpos.copy(), d.qvel.copy(), d.ctrl.copy(), d.act.copy(), d.time)}
+        return {"kwargs": self._kwargs, "np_random": self._np_random, "physics": self.sim.get_state()}
 
     def __setstate__(self, state):
         self.__init__(**state["kwargs"])
         self._np_random = state["np_random"]
-        qpos, qvel, ctrl, act, time = state["physics"]
-        d = self.sim.data
-        d.qpos[:], d.qvel[:], d.ctrl[:], d.act[:], d.time = qpos, qvel, ctrl, act, time
-        mujoco.mj_forward(self.sim.model, d)
+        self.sim.set_state(state["physics"])

@@ -60,6 +60,16 @@ class AlohaSimulator:
             self.data.ctrl[:] = START_ARM_POSE
         mujoco.mj_forward(self.model, self.data)
 
+    def get_state(self) -> np.ndarray:
+        """The full integration state (qpos, qvel, act, warm start, ctrl, mocap, time, ...)."""
+        state = np.empty(mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        return state
+
+    def set_state(self, state: np.ndarray) -> None:
+        mujoco.mj_setState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.model, self.data)
+
     def step(self, action: np.ndarray) -> None:
         self.data.ctrl[:] = self._mocap_ctrl(action) if self.end_effector else self._joint_ctrl(action)
         mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)

@@ -1,0 +1,67 @@
+"""`viper-record`: record scripted demonstrations of a task into a LeRobotDataset.
+
+    viper-record --task StackCube-v0 --episodes 50 --root data/stack_cube --image-size 96x128
+"""
+
+import argparse
+import sys
+from pathlib import Path
+
+from ..tasks.simulator import RENDER_PROFILES
+from ..tasks.tasks import TASKS
+from .recorder import RecordingConfig, record_dataset
+
+
+def image_size(text: str) -> tuple[int, int] | None:
+    if text.lower() in ("none", "0", ""):
+        return None
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"image size must look like 480x640 or 'none', got {text!r}") from None
+    return h, w
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="viper-record", description=__doc__.split("\n")[0])
+    p.add_argument("--task", required=True, help=f"one of {', '.join(TASKS)}")
+    p.add_argument("--episodes", type=int, default=50, help="successful episodes to keep (default 50)")
+    p.add_argument("--root", type=Path, required=True, help="output dataset folder (must not exist)")
+    p.add_argument("--repo-id", default="local/viper_aloha", help="dataset repo id (default local/viper_aloha)")
+    p.add_argument("--image-size", type=image_size, default=(480, 640),
+                   help="top camera HxW, or 'none' for a state-only dataset (default 480x640)")
+    p.add_argument("--render-profile", choices=RENDER_PROFILES, default="fast",
+                   help="faithful: gym-aloha's look; fast: no shadows/multisampling (default)")
+    p.add_argument("--storage", choices=("video", "image"), default="video", help="camera storage (default video)")
+    p.add_argument("--seed", type=int, default=0, help="first seed; attempts use seed, seed+1, ...")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--max-attempts", type=int, default=None, help="give up after this many (default 3N+10)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --root")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        cfg = RecordingConfig(task=args.task, episodes=args.episodes, root=args.root, repo_id=args.repo_id,
+                              image_size=args.image_size, render_profile=args.render_profile, seed=args.seed,
+                              workers=args.workers, storage=args.storage, overwrite=args.overwrite,
+                              max_attempts=args.max_attempts)
+        summary = record_dataset(cfg)
+    except (ValueError, FileExistsError, RuntimeError) as e:
+        print(f"viper-record: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"\nviper-record: interrupted; nothing was written to {args.root}. "
+              "Run the same command again to restart (the same seeds give the same dataset).", file=sys.stderr)
+        return 130
+    print(f"{summary.task}: kept {summary.kept} of {summary.attempts} attempts "
+          f"(scripted success {summary.success_rate:.0%}), {summary.frames} frames in {summary.wall_s:.1f} s "
+          f"({summary.frames_per_s:.0f} frames/s) -> {summary.root}")
+    if summary.failed_seeds:
+        print(f"failed seeds: {summary.failed_seeds}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,110 @@
+"""viper-record: a real LeRobotDataset on disk, deterministic, never half-written."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+from lerobot_policy_viper.demos.recorder import RecordingConfig, record_dataset, recording_info
+
+VIPER_RECORD = str(Path(sys.executable).parent / "viper-record")
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
+
+
+def run_cli(*args, **kw):
+    return subprocess.run([VIPER_RECORD, *args], capture_output=True, text=True, env=ENV, timeout=600, **kw)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rec") / "stack"
+    proc = run_cli("--task", "StackCube-v0", "--episodes", "2", "--root", str(root), "--image-size", "48x64",
+                   "--seed", "1", "--render-profile", "fast")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return root, proc
+
+
+def test_cli_records_a_dataset_lerobot_loads(recorded):
+    root, proc = recorded
+    assert "kept 2 of 2 attempts" in proc.stdout
+    ds = LeRobotDataset("local/viper_aloha", root=root)
+    assert ds.fps == 50 and ds.num_episodes == 2 and ds.num_frames == 800
+    assert ds.features["observation.images.top"]["shape"] == (48, 64, 3)
+    assert ds.features["observation.images.top"]["dtype"] == "video"
+    assert ds.features[OBS_STATE]["shape"] == (14,) and ds.features[ACTION]["shape"] == (14,)
+    assert ds.features[OBS_ENV_STATE]["shape"] == (14,)
+    item = ds[10]
+    assert item["observation.images.top"].shape == (3, 48, 64)
+    assert item["task"].startswith("Place the blue cube")
+    info = recording_info(root)
+    assert info["render_profile"] == "fast" and info["image_size"] == [48, 64] and info["attempts"] == 2
+    assert not any(p.name.startswith(".") for p in root.parent.iterdir())  # no staging left
+
+
+def test_cli_refuses_to_overwrite(recorded):
+    root, _ = recorded
+    before = sorted(p.relative_to(root) for p in root.rglob("*"))
+    proc = run_cli("--task", "StackCube-v0", "--episodes", "1", "--root", str(root), "--image-size", "none")
+    assert proc.returncode == 2 and "already exists" in proc.stderr and "--overwrite" in proc.stderr
+    assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
+
+
+def test_cli_unknown_task_lists_valid_ones(tmp_path):
+    proc = run_cli("--task", "Stack", "--episodes", "1", "--root", str(tmp_path / "x"))
+    assert proc.returncode == 2 and "StackCube-v0" in proc.stderr and "TransferCube-v0" in proc.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_interrupted_run_leaves_nothing_and_says_how_to_restart(tmp_path):
+    root = tmp_path / "ds"
+    proc = subprocess.Popen([VIPER_RECORD, "--task", "TransferCube-v0", "--episodes", "20", "--root", str(root),
+                             "--image-size", "48x64"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=ENV)
+    staging = tmp_path / ".ds.partial"
+    deadline = time.time() + 120
+    while not (staging / "meta").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted" in err and "Run the same command again" in err
+    assert not root.exists() and not staging.exists()
+
+
+def test_too_few_successes_leaves_nothing(tmp_path):
+    cfg = RecordingConfig(task="StackCube-v0", episodes=2, root=tmp_path / "ds", image_size=None, seed=0,
+                          max_attempts=1)  # seed 0 fails on Stack Cube
+    with pytest.raises(RuntimeError, match="Only 0 of 1 attempts"):
+        record_dataset(cfg, progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def _table(root):
+    ds = LeRobotDataset("local/viper_aloha", root=root)
+    return np.stack([ds.hf_dataset[k] for k in (OBS_STATE, ACTION, OBS_ENV_STATE)])
+
+
+def test_deterministic_for_a_seed_whatever_the_workers(tmp_path):
+    common = dict(task="StackCube-v0", episodes=2, image_size=None, seed=0)
+    a = record_dataset(RecordingConfig(root=tmp_path / "a", workers=1, **common), progress=False)
+    b = record_dataset(RecordingConfig(root=tmp_path / "b", workers=2, **common), progress=False)
+    assert a.failed_seeds == b.failed_seeds == [0] and a.attempts == b.attempts == 3
+    np.testing.assert_array_equal(_table(tmp_path / "a"), _table(tmp_path / "b"))
+
+
+def test_overwrite_replaces_only_when_asked(tmp_path):
+    root = tmp_path / "ds"
+    record_dataset(RecordingConfig(task="TransferCube-v0", episodes=1, root=root, image_size=None), progress=False)
+    with pytest.raises(FileExistsError):
+        record_dataset(RecordingConfig(task="TransferCube-v0", episodes=1, root=root, image_size=None), progress=False)
+    record_dataset(RecordingConfig(task="TransferCube-v0", episodes=2, root=root, image_size=None, overwrite=True),
+                   progress=False)
+    assert LeRobotDataset("local/viper_aloha", root=root).num_episodes == 2

@@ -1,0 +1,202 @@
+"""The task suite: gymnasium API, rewards, determinism, gym-aloha equivalence, LeRobot env type."""
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from lerobot.envs.factory import make_env_config
+
+from lerobot_policy_viper.demos.rollout import record_episode
+from lerobot_policy_viper.tasks import TASKS
+from lerobot_policy_viper.tasks.env import AlohaTaskEnv
+from lerobot_policy_viper.tasks.tasks import get_task
+
+ALL = list(TASKS)
+# One seed per task whose scripted demonstration succeeds (benchmarks/results/scripted_success.json).
+GOOD_SEED = {"TransferCube-v0": 0, "Insertion-v0": 0, "StackCube-v0": 1, "CubeStorage-v0": 0}
+
+
+def small_env(task, **kw):
+    kw.setdefault("observation_height", 48)
+    kw.setdefault("observation_width", 64)
+    kw.setdefault("render_profile", "fast")
+    return AlohaTaskEnv(task, **kw)
+
+
+def hold(env, obs, steps):
+    for _ in range(steps):
+        obs, reward, terminated, truncated, info = env.step(obs["agent_pos"])
+    return obs, reward, info
+
+
+@pytest.mark.parametrize("task", ALL)
+def test_check_env_and_spaces(task):
+    env = small_env(task, obs_type="all")
+    check_env(env, skip_render_check=False)
+    obs, info = env.reset(seed=1)
+    assert obs["pixels"]["top"].shape == (48, 64, 3) and obs["pixels"]["top"].dtype == np.uint8
+    assert obs["agent_pos"].shape == (14,)
+    assert obs["environment_state"].shape == (get_task(task).env_state_dim,)
+    assert env.observation_space.contains(obs)
+    assert env.render().shape == (480, 640, 3)
+
+
+@pytest.mark.parametrize("task", ALL)
+def test_seeded_resets_are_deterministic_and_within_ranges(task):
+    env = small_env(task, obs_type="state")
+    a, _ = env.reset(seed=7)
+    a_next = hold(env, a, 5)[0]
+    b, _ = env.reset(seed=7)
+    b_next = hold(env, b, 5)[0]
+    c, _ = env.reset(seed=8)
+    np.testing.assert_array_equal(a["environment_state"], b["environment_state"])
+    np.testing.assert_array_equal(a_next["environment_state"], b_next["environment_state"])
+    assert not np.array_equal(a["environment_state"], c["environment_state"])
+    for seed in range(20):
+        obs, _ = env.reset(seed=seed)
+        for i, (xr, yr) in enumerate(get_task(task).xy_ranges):
+            x, y, z = obs["environment_state"][7 * i : 7 * i + 3]
+            assert xr[0] <= x <= xr[1] and yr[0] <= y <= yr[1] and z == 0.05
+
+
+@pytest.mark.parametrize("task", ALL)
+def test_scripted_policy_reaches_reward_stages_in_order(task):
+    ep = record_episode(small_env(task, obs_type="state"), GOOD_SEED[task])
+    first = [int(np.argmax(ep.rewards >= k)) for k in range(1, 5)]
+    assert ep.success and ep.scripted_max_reward == 4
+    assert all((ep.rewards >= k).any() for k in range(1, 5))
+    assert first == sorted(first), first
+
+
+@pytest.mark.parametrize("task", ALL)
+def test_no_motion_never_succeeds(task):
+    env = small_env(task, obs_type="state")
+    obs, _ = env.reset(seed=0)
+    rewards = []
+    for _ in range(60):
+        obs, r, terminated, _, info = env.step(obs["agent_pos"])
+        rewards.append(r)
+        assert not info["is_success"] and not terminated
+    assert max(rewards) == 0
+
+
+def settle(task, object_qpos, steps=40):
+    env = small_env(task, obs_type="state")
+    obs, _ = env.reset(options={"object_qpos": np.asarray(object_qpos, dtype=float)})
+    return hold(env, obs, steps)
+
+
+def test_stack_success_needs_red_resting_on_blue():
+    upright = [1, 0, 0, 0]
+    _, reward, info = settle("StackCube-v0", [0.0, 0.5, 0.065, *upright, 0.0, 0.5, 0.02, *upright])
+    assert reward == 4 and info["is_success"]
+    # Red leaning on blue and the table: touching, but not stacked.
+    _, reward, info = settle("StackCube-v0", [0.035, 0.5, 0.03, *upright, 0.0, 0.5, 0.02, *upright])
+    assert reward < 4 and not info["is_success"]
+
+
+def test_storage_success_needs_cube_inside_on_the_floor():
+    upright = [1, 0, 0, 0]
+    _, reward, info = settle("CubeStorage-v0", [0.0, 0.5, 0.03, *upright, 0.0, 0.5, 0.05, *upright])
+    assert reward == 4 and info["is_success"]
+    _, reward, info = settle("CubeStorage-v0", [0.15, 0.5, 0.02, *upright, 0.0, 0.5, 0.05, *upright])
+    assert reward == 0 and not info["is_success"]
+
+
+def test_contact_checks_ignore_pair_order():
+    env = small_env("StackCube-v0", obs_type="state")
+    env.reset(options={"object_qpos": np.array([0.0, 0.5, 0.065, 1, 0, 0, 0, 0.0, 0.5, 0.02, 1, 0, 0, 0])})
+    hold(env, {"agent_pos": env.sim.agent_pos}, 20)
+    contacts = env.sim.contacts()
+    assert frozenset(("blue_box", "red_box")) in contacts and frozenset(("red_box", "blue_box")) in contacts
+
+
+@pytest.mark.parametrize(("ours", "theirs"), [("TransferCube-v0", "AlohaTransferCube-v0"),
+                                               ("Insertion-v0", "AlohaInsertion-v0")])
+def test_same_joint_commands_give_the_same_qpos_as_gym_aloha(ours, theirs):
+    import gym_aloha  # noqa: F401
+
+    ref = gym.make(f"gym_aloha/{theirs}", obs_type="pixels_agent_pos")
+    ref_obs, _ = ref.reset(seed=3)
+    physics = ref.unwrapped._env.physics
+    env = small_env(ours, obs_type="state")
+    obs, _ = env.reset(options={"object_qpos": physics.data.qpos[16:].copy()})
+    np.testing.assert_array_equal(obs["agent_pos"], ref_obs["agent_pos"])
+    rng = np.random.default_rng(0)
+    start = obs["agent_pos"].copy()
+    for k in range(15):
+        action = start + 0.05 * np.sin(0.3 * k) * rng.uniform(-1, 1, 14)
+        ref_obs, ref_r, *_ = ref.step(action)
+        obs, r, *_ = env.step(action)
+        assert r == ref_r
+    np.testing.assert_allclose(env.sim.data.qpos, physics.data.qpos, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(obs["agent_pos"], ref_obs["agent_pos"], rtol=0, atol=1e-12)
+    ref.close()
+
+
+def test_state_mode_never_renders():
+    env = small_env("TransferCube-v0", obs_type="state")
+    obs, _ = env.reset(seed=0)
+    hold(env, obs, 3)
+    assert not env.sim.renders and "pixels" not in obs
+
+
+def test_render_profiles_differ_and_only_requested_cameras_are_drawn():
+    faithful = small_env("TransferCube-v0", render_profile="faithful")
+    fast = small_env("TransferCube-v0", render_profile="fast")
+    assert faithful.sim.model.vis.quality.shadowsize == 4096 and fast.sim.model.vis.quality.shadowsize == 0
+    a, _ = faithful.reset(seed=0)
+    b, _ = fast.reset(seed=0)
+    assert set(a["pixels"]) == {"top"}
+    assert not np.array_equal(a["pixels"]["top"], b["pixels"]["top"])  # shadows drawn only in one
+    np.testing.assert_array_equal(a["agent_pos"], b["agent_pos"])
+
+
+def test_env_pickles_with_its_state_and_runs_in_async_vector_env():
+    env = small_env("StackCube-v0", obs_type="state")
+    obs, _ = env.reset(seed=2)
+    obs = hold(env, obs, 5)[0]
+    clone = pickle.loads(pickle.dumps(env))
+    a = env.step(obs["agent_pos"])[0]
+    b = clone.step(obs["agent_pos"])[0]
+    np.testing.assert_array_equal(a["environment_state"], b["environment_state"])
+    vec = gym.vector.AsyncVectorEnv([lambda: gym.make("viper_aloha/StackCube-v0", obs_type="state")] * 2)
+    try:
+        obs, _ = vec.reset(seed=[0, 1])
+        obs, reward, *_ = vec.step(obs["agent_pos"])
+        assert obs["agent_pos"].shape == (2, 14) and reward.shape == (2,)
+    finally:
+        vec.close()
+
+
+def test_unknown_task_lists_the_valid_ones():
+    with pytest.raises(ValueError, match=r"Unknown task 'Stack'.*StackCube-v0"):
+        AlohaTaskEnv("Stack")
+    with pytest.raises(ValueError, match=r"Unknown task 'Nope-v0'.*TransferCube-v0"):
+        make_env_config("viper_aloha", task="Nope-v0")
+
+
+def test_bad_actions_are_rejected():
+    env = small_env("TransferCube-v0", obs_type="state")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(14,\)"):
+        env.step(np.zeros(13))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.full(14, np.nan))
+
+
+def test_lerobot_env_type_builds_vector_envs():
+    cfg = make_env_config("viper_aloha", task="CubeStorage-v0", observation_height=48, observation_width=64)
+    assert cfg.features["pixels/top"].shape == (48, 64, 3)
+    envs = cfg.create_envs(n_envs=1)
+    vec = next(iter(next(iter(envs.values())).values()))
+    try:
+        obs, _ = vec.reset(seed=[0])
+        assert obs["pixels"]["top"].shape == (1, 48, 64, 3)
+        assert vec.call("_max_episode_steps")[0] == 400
+    finally:
+        vec.close()
+    state_cfg = make_env_config("viper_aloha", task="Insertion-v0", obs_type="state")
+    assert state_cfg.features["environment_state"].shape == (14,)

@@ -25,6 +25,8 @@ test: setup
 bench: setup
 	$(PY) benchmarks/bench_policy.py
 	$(PY) benchmarks/bench_dataloader.py
+	$(PY) benchmarks/bench_env.py
+	$(PY) benchmarks/bench_scripted.py
 
 clean-venv:
 	rm -rf $(VENV)

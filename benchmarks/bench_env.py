@@ -3,7 +3,8 @@
 Step = physics (10 substeps) + the observation. Stock gym-aloha renders three 480x640 cameras
 with its 4096 shadow map every step; `viper_aloha` renders only the top camera, at 480x640 here,
 with the `faithful` (gym-aloha's look) or `fast` (no shadows, no multisampling) profile. All are
-measured in the same run. Recording throughput is viper-record's frames/s with 1 and 2 workers.
+measured in the same run. Recording throughput is viper-record's frames/s with 1 and 2 workers,
+with top-camera frames and state-only.
 
     .venv/bin/python benchmarks/bench_env.py [--steps 40] [--episodes 4] [--record-size 96x128]
 """
@@ -40,7 +41,7 @@ def step_ms(env, steps: int) -> float:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=40)
-    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--record-size", type=image_size, default=(96, 128))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/env.json"))
     args = ap.parse_args()
@@ -55,13 +56,14 @@ def main():
     result["state_only_ms"] = round(step_ms(gym.make("viper_aloha/TransferCube-v0", obs_type="state"), args.steps), 2)
     print(json.dumps(result), flush=True)
 
-    for workers in (1, 2):
-        with tempfile.TemporaryDirectory() as tmp:
-            summary = record_dataset(RecordingConfig(
-                task="TransferCube-v0", episodes=args.episodes, root=Path(tmp) / "ds",
-                image_size=args.record_size, workers=workers), progress=False)
-        result[f"record_frames_per_s_{workers}_workers"] = round(summary.frames_per_s, 1)
-        print(workers, "workers:", round(summary.frames_per_s, 1), "frames/s", flush=True)
+    for label, size, episodes in (("images", args.record_size, args.episodes), ("state_only", None, 2 * args.episodes)):
+        for workers in (1, 2):
+            with tempfile.TemporaryDirectory() as tmp:
+                summary = record_dataset(RecordingConfig(
+                    task="TransferCube-v0", episodes=episodes, root=Path(tmp) / "ds", image_size=size,
+                    workers=workers), progress=False)
+            result[f"record_{label}_frames_per_s_{workers}_workers"] = round(summary.frames_per_s, 1)
+            print(label, workers, "workers:", round(summary.frames_per_s, 1), "frames/s", flush=True)
     result["record_image_size"] = list(args.record_size)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))

@@ -162,7 +162,8 @@ def test_env_pickles_with_its_state_and_runs_in_async_vector_env():
     a = env.step(obs["agent_pos"])[0]
     b = clone.step(obs["agent_pos"])[0]
     np.testing.assert_array_equal(a["environment_state"], b["environment_state"])
-    vec = gym.vector.AsyncVectorEnv([lambda: gym.make("viper_aloha/StackCube-v0", obs_type="state")] * 2)
+    vec = gym.vector.AsyncVectorEnv([lambda: gym.make("viper_aloha/StackCube-v0", obs_type="state")] * 2,
+                                    context="forkserver")  # as LeRobot's eval creates them
     try:
         obs, _ = vec.reset(seed=[0, 1])
         obs, reward, *_ = vec.step(obs["agent_pos"])

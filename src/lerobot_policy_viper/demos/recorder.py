@@ -13,6 +13,7 @@ import multiprocessing as mp
 import shutil
 import time
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -119,8 +120,13 @@ def _attempts(cfg: RecordingConfig) -> Iterator[Episode]:
     if cfg.workers == 1:
         yield from map(_attempt, jobs)
         return
-    with mp.get_context("spawn").Pool(cfg.workers) as pool:  # fresh interpreters: safe with EGL
-        yield from pool.imap(_attempt, jobs)
+    # Spawned interpreters inherit no GL context or thread pool; a worker that dies raises
+    # BrokenProcessPool here instead of hanging; pending attempts are cancelled when we stop.
+    pool = ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"))
+    try:
+        yield from pool.map(_attempt, jobs)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _add_episode(ds: LeRobotDataset, ep: Episode, description: str) -> None:

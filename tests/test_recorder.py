@@ -48,6 +48,16 @@ def test_cli_records_a_dataset_lerobot_loads(recorded):
     assert not any(p.name.startswith(".") for p in root.parent.iterdir())  # no staging left
 
 
+def test_env_config_renders_as_the_recording(recorded):
+    from lerobot.envs.factory import make_env_config
+
+    cfg = make_env_config("viper_aloha", task="StackCube-v0", recording=str(recorded[0]), render_profile="faithful")
+    assert cfg.render_profile == "fast" and (cfg.observation_height, cfg.observation_width) == (48, 64)
+    assert cfg.features["pixels/top"].shape == (48, 64, 3)
+    with pytest.raises(FileNotFoundError, match="viper_recording.json"):
+        make_env_config("viper_aloha", task="StackCube-v0", recording=str(recorded[0].parent))
+
+
 def test_cli_refuses_to_overwrite(recorded):
     root, _ = recorded
     before = sorted(p.relative_to(root) for p in root.rglob("*"))

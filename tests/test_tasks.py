@@ -162,12 +162,27 @@ def test_env_pickles_with_its_state_and_runs_in_async_vector_env():
     a = env.step(obs["agent_pos"])[0]
     b = clone.step(obs["agent_pos"])[0]
     np.testing.assert_array_equal(a["environment_state"], b["environment_state"])
-    vec = gym.vector.AsyncVectorEnv([lambda: gym.make("viper_aloha/StackCube-v0", obs_type="state")] * 2,
-                                    context="forkserver")  # as LeRobot's eval creates them
+    # "module:id" imports the package in the worker processes, which registers the ids there.
+    vec = gym.vector.AsyncVectorEnv(
+        [lambda: gym.make("lerobot_policy_viper.tasks:viper_aloha/StackCube-v0", obs_type="state")] * 2,
+        context="forkserver")
     try:
         obs, _ = vec.reset(seed=[0, 1])
         obs, reward, *_ = vec.step(obs["agent_pos"])
         assert obs["agent_pos"].shape == (2, 14) and reward.shape == (2,)
+    finally:
+        vec.close()
+
+
+def test_lerobot_async_vector_env():
+    cfg = make_env_config("viper_aloha", task="TransferCube-v0", obs_type="state")
+    vec = next(iter(next(iter(cfg.create_envs(n_envs=2, use_async_envs=True).values())).values()))
+    try:
+        assert isinstance(vec, gym.vector.AsyncVectorEnv)
+        obs, _ = vec.reset(seed=[0, 1])
+        assert not np.array_equal(obs["environment_state"][0], obs["environment_state"][1])
+        obs, *_ = vec.step(obs["agent_pos"])
+        assert obs["agent_pos"].shape == (2, 14)
     finally:
         vec.close()
 

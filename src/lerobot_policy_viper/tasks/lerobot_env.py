@@ -24,6 +24,9 @@ class ViperAlohaEnvConfig(EnvConfig):
         observation_height / observation_width: camera image size.
         render_profile: "faithful" (gym-aloha's look) or "fast" (no shadows, no multisampling);
             evaluate with the profile the training dataset was recorded with.
+        recording: a dataset folder made by viper-record; if set, the render profile and image
+            size are taken from it (`meta/viper_recording.json`), so evaluation renders exactly
+            as the demonstrations were rendered.
     """
 
     task: str | None = "TransferCube-v0"
@@ -34,6 +37,7 @@ class ViperAlohaEnvConfig(EnvConfig):
     observation_width: int = 640
     render_profile: str = "fast"
     render_mode: str = "rgb_array"
+    recording: str | None = None
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(14,))})
     features_map: dict[str, str] = field(
@@ -46,6 +50,13 @@ class ViperAlohaEnvConfig(EnvConfig):
 
     def __post_init__(self):
         task = get_task(self.task)  # unknown names fail here, listing the valid ones
+        if self.recording is not None:
+            from ..demos.recorder import recording_info
+
+            info = recording_info(self.recording)
+            self.render_profile = info["render_profile"]
+            if info["image_size"] is not None:
+                self.observation_height, self.observation_width = info["image_size"]
         if self.obs_type not in OBS_TYPES:
             raise ValueError(f"Unknown obs_type {self.obs_type!r}; valid: {OBS_TYPES}.")
         if self.render_profile not in RENDER_PROFILES:

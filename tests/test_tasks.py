@@ -214,5 +214,6 @@ def test_lerobot_env_type_builds_vector_envs():
         assert vec.call("_max_episode_steps")[0] == 400
     finally:
         vec.close()
+    assert vec.call("task")[0] == "CubeStorage-v0" and "container" in vec.call("task_description")[0]
     state_cfg = make_env_config("viper_aloha", task="Insertion-v0", obs_type="state")
     assert state_cfg.features["environment_state"].shape == (14,)

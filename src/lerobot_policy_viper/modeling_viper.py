@@ -269,6 +269,7 @@ class ViperPolicy(PreTrainedPolicy):
             if config.temporal_ensemble_coeff is not None
             else None
         )
+        self.monitor = None  # an optional stability monitor (lerobot_policy_viper.stability.monitor)
         self.reset()
 
     # ---- optimisation
@@ -287,8 +288,11 @@ class ViperPolicy(PreTrainedPolicy):
         span = -self.config.image_history_offsets[0] + 1
         self._extero_queues: dict[str, deque[Tensor]] = {key: deque(maxlen=span) for key in self._extero_keys}
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self.last_plan: dict[str, Tensor] | None = None
         if self.temporal_ensembler is not None:
             self.temporal_ensembler.reset()
+        if self.monitor is not None:
+            self.monitor.reset()
 
     @property
     def _extero_keys(self) -> list[str]:
@@ -318,11 +322,19 @@ class ViperPolicy(PreTrainedPolicy):
         return state_history, extero
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """Observe one step (normalised, batched) and return the planned (B, N, A) actions."""
+    def plan(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Observe one step (normalised, batched) and return the model's whole prediction:
+        "action" (B, N, A), "state" (B, N, S) and "extero" where predicted. Kept as `last_plan`."""
         self.eval()
         self._observe(batch)
-        return self.model(*self._history_inputs())["action"]
+        self.last_plan = self.model(*self._history_inputs())
+        if self.monitor is not None:
+            self.monitor.update(self.last_plan)
+        return self.last_plan
+
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """Observe one step (normalised, batched) and return the planned (B, N, A) actions."""
+        return self.plan(batch)["action"]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:

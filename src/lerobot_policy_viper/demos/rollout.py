@@ -59,7 +59,7 @@ def record_episode(env: AlohaTaskEnv, seed: int, steps: int = EPISODE_STEPS) -> 
     """One demonstration for `seed` (object poses drawn by the env's seeded reset)."""
     obs, info = env.reset(seed=seed)
     object_qpos = info["object_qpos"]
-    joints, scripted_best = scripted_joint_trajectory(env.task.name, object_qpos, steps)
+    joints, scripted_best = scripted_joint_trajectory(env.task, object_qpos, steps)
     states, env_states, images, rewards = [], [], [], []
     for t in range(steps):
         states.append(obs["agent_pos"])

@@ -145,6 +145,22 @@ def insertion_waypoints(init_left, init_right, objects, placed=None) -> Waypoint
     return WaypointPolicy(left, right)
 
 
+def _right_pick_and_drop(init_right, cube, q_right, over, drop, retreat) -> list[Waypoint]:
+    """Right arm of Stack Cube and Cube Storage: pick the red cube, wait beside the centre while
+    the left arm places its object, move over the target, lower, release, retreat."""
+    wait = np.array([0.15, 0.5, 0.15])
+    return [_start(init_right),
+            _wp(90, cube + [0, 0, 0.12], q_right, 1),
+            _wp(130, cube + [0, 0, -0.015], q_right, 1),
+            _wp(170, cube + [0, 0, -0.015], q_right, 0),
+            _wp(200, wait, q_right, 0),
+            _wp(270, wait, q_right, 0),
+            _wp(320, over, q_right, 0),
+            _wp(360, drop, q_right, 0),
+            _wp(370, drop, q_right, 1),
+            _wp(400, retreat, q_right, 1)]
+
+
 def stack_cube_waypoints(init_left, init_right, objects, placed=None) -> WaypointPolicy:
     """`placed`: object poses once the left arm has put the blue cube down; the red cube is then
     stacked where the blue one actually is (the centre, until observed)."""
@@ -161,17 +177,8 @@ def stack_cube_waypoints(init_left, init_right, objects, placed=None) -> Waypoin
             _wp(270, centre, q_left, 1),
             _wp(300, centre + [-0.15, 0, 0.15], q_left, 1),
             _wp(400, centre + [-0.15, 0, 0.15], q_left, 1)]
-    wait = centre + [0.15, 0, 0.1]
-    right = [_start(init_right),
-             _wp(90, red + [0, 0, 0.12], q_right, 1),
-             _wp(130, red + [0, 0, -0.015], q_right, 1),
-             _wp(170, red + [0, 0, -0.015], q_right, 0),
-             _wp(200, wait, q_right, 0),
-             _wp(270, wait, q_right, 0),
-             _wp(320, target + [0, 0, 0.1], q_right, 0),
-             _wp(360, target + [0, 0, 0.05], q_right, 0),
-             _wp(370, target + [0, 0, 0.05], q_right, 1),
-             _wp(400, target + [0.15, 0, 0.15], q_right, 1)]
+    right = _right_pick_and_drop(init_right, red, q_right, over=target + [0, 0, 0.1], drop=target + [0, 0, 0.05],
+                                 retreat=target + [0.15, 0, 0.15])
     return WaypointPolicy(left, right)
 
 
@@ -193,17 +200,8 @@ def cube_storage_waypoints(init_left, init_right, objects, placed=None) -> Waypo
             _wp(270, centre + wall, q_left, half_open),
             _wp(300, centre + [-0.15, 0, 0.15], q_left, half_open),
             _wp(400, centre + [-0.15, 0, 0.15], q_left, half_open)]
-    wait = np.array([0, 0.5, 0.05]) + [0.15, 0, 0.1]
-    right = [_start(init_right),
-             _wp(90, cube + [0, 0, 0.12], q_right, 1),
-             _wp(130, cube + [0, 0, -0.015], q_right, 1),
-             _wp(170, cube + [0, 0, -0.015], q_right, 0),
-             _wp(200, wait, q_right, 0),
-             _wp(270, wait, q_right, 0),
-             _wp(320, target + [0, 0, 0.05], q_right, 0),
-             _wp(360, target + [0, 0, 0.02], q_right, 0),
-             _wp(370, target + [0, 0, 0.02], q_right, 1),
-             _wp(400, target + [0.15, 0, 0.15], q_right, 1)]
+    right = _right_pick_and_drop(init_right, cube, q_right, over=target + [0, 0, 0.05], drop=target + [0, 0, 0.02],
+                                 retreat=target + [0.15, 0, 0.15])
     return WaypointPolicy(left, right)
 
 

@@ -49,12 +49,14 @@ class AlohaTaskEnv(gym.Env):
                             observation_width=observation_width, cameras=tuple(cameras),
                             render_profile=render_profile, render_mode=render_mode,
                             visualization_height=visualization_height, visualization_width=visualization_width)
-        self.task: Task = get_task(task)
+        self.task_spec: Task = get_task(task)
+        # LeRobot's eval reads these two from every sub-environment.
+        self.task, self.task_description = self.task_spec.name, self.task_spec.description
         self.obs_type, self.cameras, self.render_mode = obs_type, tuple(cameras), render_mode
         self.image_size = (observation_height, observation_width)
         self.visualization_size = (visualization_height, visualization_width)
         self.render_profile = render_profile
-        self.sim = AlohaSimulator(build_model(self.task.scene, end_effector=False), render_profile)
+        self.sim = AlohaSimulator(build_model(self.task_spec.scene, end_effector=False), render_profile)
         unknown = [c for c in self.cameras if c not in {self.sim.model.camera(i).name for i in range(self.sim.model.ncam)}]
         if unknown:
             raise ValueError(f"Unknown cameras {unknown}.")
@@ -64,7 +66,7 @@ class AlohaTaskEnv(gym.Env):
             obs["pixels"] = spaces.Dict(
                 {c: spaces.Box(0, 255, (*self.image_size, 3), np.uint8) for c in self.cameras})
         if obs_type in ("state", "all"):
-            obs["environment_state"] = spaces.Box(-1000.0, 1000.0, (self.task.env_state_dim,), np.float64)
+            obs["environment_state"] = spaces.Box(-1000.0, 1000.0, (self.task_spec.env_state_dim,), np.float64)
         self.observation_space = spaces.Dict(obs)
         self.action_space = self._action_space(self.sim.model)
 
@@ -82,11 +84,11 @@ class AlohaTaskEnv(gym.Env):
         super().reset(seed=seed)
         object_qpos = (options or {}).get("object_qpos")
         if object_qpos is None:
-            object_qpos = self.task.sample_object_qpos(self.np_random)
+            object_qpos = self.task_spec.sample_object_qpos(self.np_random)
         object_qpos = np.asarray(object_qpos, dtype=np.float64)
-        if object_qpos.shape != (self.task.env_state_dim,):
+        if object_qpos.shape != (self.task_spec.env_state_dim,):
             raise ValueError(
-                f"options['object_qpos'] must have shape ({self.task.env_state_dim},), got {object_qpos.shape}.")
+                f"options['object_qpos'] must have shape ({self.task_spec.env_state_dim},), got {object_qpos.shape}.")
         self.sim.reset(object_qpos)
         return self._observation(), {"is_success": False, "object_qpos": object_qpos.copy()}
 
@@ -97,7 +99,7 @@ class AlohaTaskEnv(gym.Env):
         if not np.isfinite(action).all():
             raise ValueError(f"action contains NaN or infinite values: {action}.")
         self.sim.step(action)
-        reward = self.task.reward(self.sim)
+        reward = self.task_spec.reward(self.sim)
         success = reward == MAX_REWARD
         return self._observation(), float(reward), success, False, {"is_success": success}
 

@@ -1,0 +1,186 @@
+"""The main job: record demonstrations, train Viper with lerobot-train, evaluate with lerobot-eval.
+
+    .venv/bin/python scripts/demo.py [--task TransferCube-v0] [--config configs/viper_cpu_state.json]
+                                     [--episodes 50] [--eval-episodes 50] [--out outputs/demo] [--fresh]
+
+Every stage is the real command line (viper-record, lerobot-train, lerobot-eval). A second run
+reuses what the first one made (the dataset, a finished training run) unless --fresh is given or
+the settings changed. Evaluation uses seeds the demonstrations never used (--eval-seed).
+"""
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(cmd: list[str], log: Path) -> float:
+    """Run a stage with its own progress bars on the terminal, its whole output copied to `log`."""
+    print(f"\n$ {' '.join(cmd)}\n  (log: {log})", flush=True)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    out = sys.stdout.buffer
+    with open(log, "wb") as f:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        pending = b""
+        while chunk := os.read(proc.stdout.fileno(), 65536):
+            f.write(chunk)
+            *lines, pending = (pending + chunk).split(b"\n")
+            out.write(b"".join(line + b"\n" for line in lines if not _noise(line)))
+            bar, sep, pending = pending.rpartition(b"\r")  # progress-bar redraws pass straight through
+            out.write(bar + sep)
+            out.flush()
+        proc.wait()
+    if proc.returncode:
+        raise SystemExit(f"stage failed with exit code {proc.returncode}; see {log}")
+    return time.perf_counter() - start
+
+
+NOISE = (b"libtorchcodec", b"libavutil", b"Svt[", b"ctypes", b"torch/_ops.py", b"FFmpeg", b"load_library",
+         b"_dlopen", b"self._handle", b"raise OSError", b"Traceback", b"The above exception", b"[mp4 @",
+         b"^^^^", b"torchcodec", b"Map:", b"TorchCodec", b"versions 4, 5", b"version is relevant",
+         b"full-shared", b"this version of", b"table:", b"https://github.com/pytorch/torchcodec",
+         b"Another runtime dependency", b"were raised as we tried", b"Likely causes")
+
+
+def _noise(line: bytes) -> bool:
+    """torchcodec's fallback traceback and encoder chatter (see README, troubleshooting)."""
+    return not line.strip() or any(s in line for s in NOISE)
+
+
+def stamp_matches(path: Path, settings: dict) -> bool:
+    return path.is_file() and json.loads(path.read_text()) == settings
+
+
+def record(args) -> tuple[Path, float]:
+    data = args.out / "data" / args.task
+    settings = {"task": args.task, "episodes": args.episodes, "seed": args.seed, "image_size": args.image_size}
+    stamp = args.out / "data" / f"{args.task}.settings.json"
+    if data.exists() and stamp_matches(stamp, settings) and not args.fresh:
+        print(f"reusing demonstrations in {data}")
+        return data, 0.0
+    cmd = [str(BIN / "viper-record"), "--task", args.task, "--episodes", str(args.episodes), "--root", str(data),
+           "--image-size", args.image_size, "--seed", str(args.seed), "--overwrite"]
+    wall = run(cmd, args.out / "logs" / "record.log")
+    stamp.write_text(json.dumps(settings))
+    return data, wall
+
+
+def train(args, data: Path) -> tuple[Path, float]:
+    out = args.out / "train"
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    settings = {"config": Path(args.config).read_text(), "data": str(data), "steps": args.steps,
+                "dataset_mtime": (data / "meta" / "info.json").stat().st_mtime}
+    stamp = args.out / "train.settings.json"
+    if ckpt.is_dir() and stamp_matches(stamp, settings) and not args.fresh:
+        print(f"reusing the trained policy in {ckpt}")
+        return ckpt, 0.0
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [str(BIN / "lerobot-train"), f"--config_path={args.config}", f"--dataset.root={data}",
+           f"--output_dir={out}", "--policy.device=cpu"]
+    if args.steps:
+        cmd.append(f"--steps={args.steps}")
+    wall = run(cmd, args.out / "logs" / "train.log")
+    stamp.write_text(json.dumps(settings))
+    return ckpt, wall
+
+
+def evaluate(args, ckpt: Path, data: Path) -> tuple[dict, float]:
+    out = args.out / "eval"
+    shutil.rmtree(out, ignore_errors=True)
+    policy_cfg = json.loads((ckpt / "config.json").read_text())
+    obs_type = "pixels_agent_pos" if any(k.startswith("observation.images") for k in policy_cfg["input_features"]) else "state"
+    cmd = [str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=viper_aloha",
+           f"--env.task={args.task}", f"--env.obs_type={obs_type}", f"--env.recording={data}",
+           f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={min(args.eval_episodes, 10)}",
+           "--eval.use_async_envs=false",  # the envs are cheap; worker start-up is not
+           f"--seed={args.eval_seed}", f"--output_dir={out}"]
+    wall = run(cmd, args.out / "logs" / "eval.log")
+    return json.loads((out / "eval_info.json").read_text()), wall
+
+
+def ms_per_action(ckpt: Path, task: str, data: Path, steps: int = 200) -> tuple[float, int]:
+    """Median ms of `select_action` (preprocessing and postprocessing included) in one env."""
+    import gymnasium as gym
+    import torch
+    from lerobot.envs.utils import preprocess_observation
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_policy_viper.demos.recorder import recording_info
+    from lerobot_policy_viper.modeling_viper import ViperPolicy
+
+    policy = ViperPolicy.from_pretrained(ckpt)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    info = recording_info(data)
+    obs_type = "pixels_agent_pos" if policy.config.uses_images else "state"
+    size = info["image_size"] or (480, 640)
+    env = gym.make(f"viper_aloha/{task}", obs_type=obs_type, render_profile=info["render_profile"],
+                   observation_height=size[0], observation_width=size[1])
+    obs, _ = env.reset(seed=10**6)
+    policy.reset()
+    times = []
+    for _ in range(steps):
+        batch = preprocess_observation(obs)
+        start = time.perf_counter()
+        with torch.inference_mode():
+            action = post(policy.select_action(pre(batch)))
+        times.append(time.perf_counter() - start)
+        obs, _, terminated, truncated, _ = env.step(action[0].numpy())
+        if terminated or truncated:
+            obs, _ = env.reset()
+            policy.reset()
+    params = sum(p.numel() for p in policy.parameters())
+    return 1000 * statistics.median(times), params
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--task", default="TransferCube-v0")
+    ap.add_argument("--config", default=str(ROOT / "configs" / "viper_cpu_state.json"))
+    ap.add_argument("--episodes", type=int, default=50, help="demonstrations to record")
+    ap.add_argument("--image-size", default="none", help="HxW for a pixel preset, 'none' for state input")
+    ap.add_argument("--steps", type=int, default=None, help="override the preset's training steps")
+    ap.add_argument("--eval-episodes", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0, help="first demonstration seed")
+    ap.add_argument("--eval-seed", type=int, default=100_000, help="first evaluation seed (held out)")
+    ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "demo")
+    ap.add_argument("--fresh", action="store_true", help="redo every stage")
+    args = ap.parse_args()
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    start = time.perf_counter()
+    data, t_rec = record(args)
+    ckpt, t_train = train(args, data)
+    info, t_eval = evaluate(args, ckpt, data)
+    ms, params = ms_per_action(ckpt, args.task, data)
+    agg = info["overall"] if "overall" in info else info["aggregated"]
+    success = agg["pc_success"]
+    summary = {"task": args.task, "config": str(args.config), "success_rate_pct": success,
+               "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "ms_per_action": round(ms, 2),
+               "params": params, "wall_s": {"record": round(t_rec), "train": round(t_train), "eval": round(t_eval),
+                                            "total": round(time.perf_counter() - start)},
+               "checkpoint": str(ckpt), "eval_videos": str(args.out / "eval" / "videos"),
+               "logs": str(args.out / "logs")}
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print("\n== Viper demo ==")
+    print(f"task            {args.task} ({args.eval_episodes} held-out episodes, seeds {args.eval_seed}+)")
+    print(f"success rate    {success:.1f}%")
+    print(f"ms per action   {ms:.1f} (median select_action, CPU)")
+    print(f"parameters      {params / 1e6:.2f}M")
+    print(f"wall time       record {t_rec:.0f}s, train {t_train:.0f}s, eval {t_eval:.0f}s")
+    print(f"checkpoint      {ckpt}")
+    print(f"eval videos     {summary['eval_videos']}")
+    print(f"logs            {summary['logs']}  (summary: {args.out / 'summary.json'})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""Closed-loop stability analysis of a trained Viper checkpoint on a `viper_aloha` task.
+
+The checkpoint runs in the environment; at a given step a perturbation is applied (push an
+object, offset the arm joints, hold a gripper open); at every re-planning step the model's
+predicted sequence is scored against a reference trajectory built from the demonstrations
+(`reference.py`) with the training loss's d_X and d_U, giving l(n), V_N(n), its first
+difference, eq. 10 and alpha(n) (`lyapunov.py`).
+
+For camera policies the image term of d_X is left out of the analysis: a blend of demonstration
+images is no reference for the current scene (the paper makes the same point, §III-B (3)), so
+l and V_N use the proprio and action terms; for environment-state policies the object-pose
+term is included.
+"""
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs.utils import preprocess_observation
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.processor import NormalizerProcessorStep
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+from ..demos.recorder import recording_info
+from ..modeling_viper import ViperPolicy
+from ..tasks.env import AlohaTaskEnv
+from ..tasks.scenes import N_ROBOT_QPOS
+from ..tasks.tasks import get_task
+from .lyapunov import alpha_estimates, decrease_holds, perturbation_summary, stage_cost_sequence
+from .reference import Demonstrations, build_reference
+
+KINDS = ("push", "joints", "gripper")
+ARMS = {"left": slice(0, 6), "right": slice(8, 14)}
+GRIPPER_ACTION = {"left": 6, "right": 13}
+
+
+@dataclass
+class Perturbation:
+    """`push`: move object `target` (index) by `offset` (x, y, z metres);
+    `joints`: add `offset` (6 radians, or one value for all) to arm `target` ("left"/"right");
+    `gripper`: hold gripper `target` open for `duration` steps."""
+
+    kind: str
+    step: int
+    target: str | int = 0
+    offset: tuple[float, ...] = (0.03, 0.0, 0.0)
+    duration: int = 20
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"Unknown perturbation kind {self.kind!r}; valid: {KINDS}.")
+        if self.step < 1:
+            raise ValueError(f"Perturbation step must be >= 1, got {self.step}.")
+        if self.kind in ("joints", "gripper") and self.target not in ARMS:
+            raise ValueError(f"{self.kind} perturbation needs target 'left' or 'right', got {self.target!r}.")
+
+    @classmethod
+    def parse(cls, text: str) -> "Perturbation":
+        """'push:150:0:0.03,0,0' | 'joints:200:right:0.2' | 'gripper:250:right:30'."""
+        parts = text.split(":")
+        if len(parts) != 4:
+            raise ValueError(f"Perturbation must be kind:step:target:value, got {text!r}.")
+        kind, step, target, value = parts
+        target = int(target) if target.isdigit() else target
+        if kind == "gripper":
+            return cls(kind, int(step), target, duration=int(value))
+        return cls(kind, int(step), target, offset=tuple(float(v) for v in value.split(",")))
+
+    def apply(self, env: AlohaTaskEnv) -> None:
+        data = env.sim.data
+        if self.kind == "push":
+            n_objects = env.task_spec.env_state_dim // 7
+            if not 0 <= int(self.target) < n_objects:
+                raise ValueError(f"push target must be an object index < {n_objects}, got {self.target!r}.")
+            start = N_ROBOT_QPOS + 7 * int(self.target)
+            data.qpos[start : start + 3] += np.resize(np.asarray(self.offset, dtype=float), 3)
+            data.qvel[:] = 0.0
+        elif self.kind == "joints":
+            data.qpos[ARMS[self.target]] += np.resize(np.asarray(self.offset, dtype=float), 6)
+        mujoco.mj_forward(env.sim.model, data)
+
+    def override(self, t: int, action: np.ndarray) -> np.ndarray:
+        if self.kind == "gripper" and self.step <= t < self.step + self.duration:
+            action = action.copy()
+            action[GRIPPER_ACTION[self.target]] = 1.0
+        return action
+
+
+@dataclass
+class StabilityReport:
+    checkpoint: str
+    task: str
+    seed: int
+    alpha: float
+    perturbations: list[dict]
+    steps: list[dict] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def load_viper(checkpoint: str | Path) -> tuple[ViperPolicy, object, object]:
+    cfg = PreTrainedConfig.from_pretrained(checkpoint)
+    if cfg.type != "viper":
+        raise ValueError(f"{checkpoint} is a {cfg.type!r} checkpoint; the stability analysis needs a Viper one.")
+    policy = ViperPolicy.from_pretrained(checkpoint)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    return policy, pre, post
+
+
+def _normaliser(pre) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    step = next(s for s in pre.steps if isinstance(s, NormalizerProcessorStep))
+    stats = step.stats
+    return {k: (torch.as_tensor(stats[k]["mean"]).float(), torch.as_tensor(stats[k]["std"]).float())
+            for k in (OBS_STATE, ACTION, OBS_ENV_STATE) if k in stats}
+
+
+def _norm(x: np.ndarray, key: str, stats) -> torch.Tensor:
+    mean, std = stats[key]
+    return ((torch.as_tensor(x).float() - mean) / (std + 1e-8)).unsqueeze(0)
+
+
+SEARCH = 10  # steps the reference clock may run ahead of the previous alignment per re-plan
+
+
+def align(ref_states: torch.Tensor, state: torch.Tensor, tau: int, lag: int) -> int:
+    """Reference time for the current state: the nearest reference state (normalised proprio,
+    L1) among tau..tau+SEARCH+lag, never going back. This is the "length adjustment" applied
+    on line: a closed loop that runs slower or faster than the demonstrations, or is set back by a
+    perturbation, is compared with the matching phase of the reference, not with the clock."""
+    end = min(len(ref_states), tau + SEARCH + max(lag, 0) + 1)
+    d = (ref_states[tau:end] - state).abs().mean(-1)
+    return tau + int(torch.argmin(d))
+
+
+def _rollout(policy, pre, post, env: AlohaTaskEnv, seed: int, perturbations: list[Perturbation], reference,
+             stats, max_steps: int) -> tuple[list[int], np.ndarray, bool]:
+    """One closed-loop episode; returns (re-plan steps, stage costs (re-plans, N), success)."""
+    cfg, n = policy.config, policy.config.horizon
+    obs, _ = env.reset(seed=seed)
+    costs, plan_steps, success, seen, tau = [], [], False, None, 0
+    ref_states = _norm(reference.states, OBS_STATE, stats)[0]
+    policy.reset()
+    for t in range(max_steps):
+        for p in perturbations:
+            if p.step == t:
+                p.apply(env)
+                obs = env._observation()
+        batch = pre(preprocess_observation(obs))
+        with torch.inference_mode():
+            action = policy.select_action(batch)
+        if policy.last_plan is not seen:  # this step re-planned
+            seen = policy.last_plan
+            tau = align(ref_states, batch[OBS_STATE][0], tau, t - tau)
+            plan = {k: v for k, v in seen.items() if k in ("action", "state", "extero")}
+            ref = {ACTION: _norm(reference.window("actions", tau, n), ACTION, stats),
+                   "state": _norm(reference.window("states", tau + 1, n), OBS_STATE, stats)}
+            if not cfg.uses_images and "extero" in plan:
+                steps = np.clip([tau + k for k in cfg.image_target_steps], 0, len(reference.env_states) - 1)
+                ref["extero"] = _norm(reference.env_states[steps], OBS_ENV_STATE, stats)
+            else:
+                plan.pop("extero", None)
+            costs.append(stage_cost_sequence(plan, ref, cfg)[0])
+            plan_steps.append(t)
+        action = post(action)[0].numpy()
+        for p in perturbations:
+            action = p.override(t, action)
+        obs, _, _, _, step_info = env.step(action)
+        if step_info["is_success"]:  # the episode ends there, as in lerobot-eval
+            success = True
+            break
+    return plan_steps, np.stack(costs), success
+
+
+def analyse(checkpoint: str | Path, task: str, dataset: str | Path, perturbations: list[Perturbation],
+            seed: int = 100_000, alpha: float = 0.5, max_steps: int = 400, neighbours: int = 5,
+            window: int = 40, band: float = 0.5) -> StabilityReport:
+    """Run the checkpoint on `task` with `perturbations` and score every re-plan (see module doc).
+
+    The same seed is also run without perturbations, for comparison (`V_N_nominal`). After each
+    perturbation the bounded region is V_N <= (1 + band) * V_N before it (`lyapunov.perturbation_summary`).
+    """
+    spec = get_task(task)
+    for p in perturbations:
+        if p.step >= max_steps:
+            raise ValueError(f"Perturbation at step {p.step} is past the episode's end ({max_steps} steps).")
+    policy, pre, post = load_viper(checkpoint)
+    cfg = policy.config
+    info = recording_info(dataset)
+    size = info["image_size"] or (480, 640)
+    env = AlohaTaskEnv(task, obs_type="pixels_agent_pos" if cfg.uses_images else "state",
+                       observation_height=size[0], observation_width=size[1], render_profile=info["render_profile"])
+    _, reset_info = env.reset(seed=seed)
+    reference = build_reference(Demonstrations.load(dataset), reset_info["object_qpos"], k=neighbours)
+    stats = _normaliser(pre)
+    nominal_steps, nominal_costs, nominal_success = _rollout(policy, pre, post, env, seed, [], reference, stats, max_steps)
+    plan_steps, costs, success = _rollout(policy, pre, post, env, seed, perturbations, reference, stats, max_steps)
+    env.close()
+
+    v, l0, v_nom = costs.sum(1), costs[:, 0], nominal_costs.sum(1)
+    alphas = alpha_estimates(v, l0)
+    holds = decrease_holds(v, l0, alpha)
+    report = StabilityReport(str(checkpoint), spec.name, seed, alpha, [asdict(p) for p in perturbations])
+    for i, t in enumerate(plan_steps):
+        last = i + 1 >= len(v)
+        report.steps.append({"step": t, "V_N": float(v[i]), "V_N_nominal": float(v_nom[min(i, len(v_nom) - 1)]),
+                             "l": float(l0[i]), "dV": None if last else float(v[i + 1] - v[i]),
+                             "alpha": None if last or np.isnan(alphas[i]) else float(alphas[i]),
+                             "eq10": None if last else bool(holds[i])})
+    starts = [int(np.searchsorted(plan_steps, p.step)) for p in perturbations]
+    ends = sorted(starts)[1:] + [len(v)]
+    finite = alphas[np.isfinite(alphas)]
+    report.summary = {
+        "success": success,
+        "nominal_success": nominal_success,
+        "replans": len(plan_steps),
+        "bounded_region_band": band,
+        "fraction_eq10": float(holds.mean()) if holds.size else None,
+        "alpha_min": float(finite.min()) if finite.size else None,
+        "alpha_percentiles": {q: float(np.percentile(finite, q)) for q in (5, 25, 50, 75, 95)} if finite.size else {},
+        "perturbations": [asdict(perturbation_summary(v, at, end, band, window)) | {"kind": p.kind, "step": p.step}
+                          for p, at, end in zip(perturbations, starts, ends, strict=True)],
+        "reference": {"neighbours": reference.neighbours, "weights": reference.weights},
+    }
+    return report

@@ -1,0 +1,70 @@
+"""`viper-stability`: Lyapunov stability analysis of Viper checkpoints (paper §III-D, Fig. 4, Fig. 6).
+
+    viper-stability rollout --checkpoint CKPT [--checkpoint CKPT2 ...] --task TransferCube-v0 \\
+        --dataset DATA --perturb push:150:0:0.03,0,0 --perturb gripper:250:left:30 --out outputs/stability
+    viper-stability layers --checkpoint CKPT --dataset DATA --index 120 --out outputs/stability/fig4.png
+
+Perturbations: push:STEP:OBJECT:DX,DY,DZ | joints:STEP:ARM:RADIANS[,..6] | gripper:STEP:ARM:DURATION.
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .analysis import Perturbation, analyse
+from .layers import layer_pca_figure
+from .plots import plot_stability
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="viper-stability", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("rollout", help="closed-loop V_N, l, alpha(n) under perturbations (Fig. 6)")
+    r.add_argument("--checkpoint", action="append", required=True, help="a Viper pretrained_model folder (repeat)")
+    r.add_argument("--task", required=True)
+    r.add_argument("--dataset", required=True, help="the demonstrations (viper-record output) for the reference")
+    r.add_argument("--perturb", action="append", default=[], help="kind:step:target:value (repeat)")
+    r.add_argument("--seed", type=int, default=100_000)
+    r.add_argument("--alpha", type=float, default=0.5, help="alpha of eq. 10, in (0, 1]")
+    r.add_argument("--steps", type=int, default=400)
+    r.add_argument("--neighbours", type=int, default=5, help="demonstrations blended into the reference")
+    r.add_argument("--out", type=Path, default=Path("outputs/stability"))
+    lay = sub.add_parser("layers", help="PCA of every layer's predicted proprio trajectory (Fig. 4)")
+    lay.add_argument("--checkpoint", required=True)
+    lay.add_argument("--dataset", required=True)
+    lay.add_argument("--index", type=int, default=120, help="dataset frame whose window is used")
+    lay.add_argument("--out", type=Path, default=Path("outputs/stability/layers_pca.png"))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        if args.command == "layers":
+            print(f"wrote {layer_pca_figure(args.checkpoint, args.dataset, args.index, args.out)}")
+            return 0
+        perturbations = [Perturbation.parse(t) for t in args.perturb]
+        reports = []
+        for ckpt in args.checkpoint:
+            rep = analyse(ckpt, args.task, args.dataset, perturbations, seed=args.seed, alpha=args.alpha,
+                          max_steps=args.steps, neighbours=args.neighbours).to_dict()
+            reports.append(rep)
+            s = rep["summary"]
+            print(f"{ckpt}: success={s['success']} eq.10 holds on {100 * (s['fraction_eq10'] or 0):.0f}% of "
+                  f"re-plans, alpha min {s['alpha_min']}, median {s['alpha_percentiles'].get(50)}")
+            for p in s["perturbations"]:
+                print(f"  {p['kind']}@{p['step']}: V_N {p['v_before']:.3f} -> peak {p['v_peak']:.3f} -> "
+                      f"{p['v_min_after']:.3f}, back in the bounded region after {p['reentry_steps']} re-plans")
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "report.json").write_text(json.dumps(reports if len(reports) > 1 else reports[0], indent=2))
+        plot_stability(reports, args.out / "stability.png")
+        print(f"wrote {args.out / 'report.json'} and {args.out / 'stability.png'}")
+    except (ValueError, FileNotFoundError) as e:
+        print(f"viper-stability: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""Figures: the paper's Fig. 6 layout (V_N over time; its first difference against the stage
+cost) for one or several checkpoints side by side, and Fig. 4 (PCA of each layer's predicted
+proprio trajectory against the ground truth)."""
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def plot_stability(reports: list[dict], path: str | Path) -> Path:
+    """Top: V_N(n) with the perturbations marked; bottom: Delta V_N(n) and -alpha * l(n)."""
+    fig, axes = plt.subplots(2, len(reports), figsize=(5 * len(reports), 6), squeeze=False, sharex="col")
+    for col, rep in enumerate(reports):
+        steps = np.array([s["step"] for s in rep["steps"]])
+        v = np.array([s["V_N"] for s in rep["steps"]])
+        v_nom = np.array([s["V_N_nominal"] for s in rep["steps"]])
+        band = rep["summary"]["bounded_region_band"]
+        l0 = np.array([s["l"] for s in rep["steps"]])
+        dv = np.array([np.nan if s["dV"] is None else s["dV"] for s in rep["steps"]])
+        top, bottom = axes[0, col], axes[1, col]
+        top.plot(steps, v_nom, color="grey", lw=1, ls=":",
+                 label=f"$V_N$ unperturbed (success={rep['summary']['nominal_success']})")
+        top.plot(steps, v, color="tab:blue", lw=1.5, label="$V_N$ perturbed")
+        bottom.plot(steps, dv, color="tab:green", lw=1.2, label=r"$\Delta V_N(n) = V_N(n+1) - V_N(n)$")
+        bottom.plot(steps, -rep["alpha"] * l0, color="tab:red", lw=1.2, label=rf"$-\alpha\,\ell(n)$, $\alpha$={rep['alpha']}")
+        bottom.axhline(0, color="black", lw=0.5)
+        for p, summary in zip(rep["perturbations"], rep["summary"]["perturbations"], strict=True):
+            i = summary["at"]
+            top.hlines((1 + band) * summary["v_before"], steps[i], steps[min(len(steps) - 1, i + 60)],
+                       color="grey", lw=1, label="bounded region" if i == rep["summary"]["perturbations"][0]["at"] else None)
+            for ax in (top, bottom):
+                ax.axvline(p["step"], color="tab:orange", ls="--", lw=1)
+            top.annotate(p["kind"], (p["step"], top.get_ylim()[1]), fontsize=8, color="tab:orange",
+                         ha="left", va="top")
+        name = Path(rep["checkpoint"]).parent.parent.name if "checkpoints" in rep["checkpoint"] else rep["checkpoint"]
+        top.set_title(f"{rep['task']} - {name}\nsuccess={rep['summary']['success']}, "
+                      f"eq.10 on {100 * (rep['summary']['fraction_eq10'] or 0):.0f}% of re-plans", fontsize=9)
+        top.set_ylabel("Lyapunov function $V_N$")
+        bottom.set_ylabel("first difference / stage cost")
+        bottom.set_xlabel("environment step n")
+        top.legend(fontsize=7)
+        bottom.legend(fontsize=7)
+    return _save(fig, path)
+
+
+def _save(fig, path: str | Path) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_layer_pca(layers: np.ndarray, truth: np.ndarray, path: str | Path) -> Path:
+    """layers: (L, T, S) each layer's predicted proprio trajectory; truth: (T, S).
+
+    One PCA (fit on the ground truth and every layer together) projects all trajectories to 2D;
+    points are coloured by time step (blue -> yellow), one panel per layer plus the ground truth.
+    """
+    n_layers, t, _ = layers.shape
+    stacked = np.concatenate([layers.reshape(-1, layers.shape[-1]), truth])
+    mean = stacked.mean(0)
+    _, s, vt = np.linalg.svd(stacked - mean, full_matrices=False)
+    ratio = s**2 / (s**2).sum()
+    project = lambda x: (x - mean) @ vt[:2].T  # noqa: E731
+    fig, axes = plt.subplots(1, n_layers + 1, figsize=(2.6 * (n_layers + 1), 2.8), sharex=True, sharey=True)
+    colours = np.linspace(0, 1, t)
+    for i in range(n_layers + 1):
+        xy = project(layers[i] if i < n_layers else truth)
+        axes[i].scatter(xy[:, 0], xy[:, 1], c=colours, cmap="viridis", s=10)
+        axes[i].set_title(f"Trajectory {i + 1}" if i < n_layers else "Trajectory gt", fontsize=9)
+        axes[i].set_xlabel(f"PC1 ({100 * ratio[0]:.1f}%)", fontsize=8)
+    axes[0].set_ylabel(f"PC2 ({100 * ratio[1]:.1f}%)", fontsize=8)
+    return _save(fig, path)

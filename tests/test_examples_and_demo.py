@@ -1,0 +1,79 @@
+"""The README's main job at toy scale, the examples, and multi-process training with accelerate."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "TOKENIZERS_PARALLELISM": "false"}
+
+
+def run(cmd, timeout=900):
+    proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=ENV, timeout=timeout, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    return proc
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    cmd = [sys.executable, ROOT / "scripts" / "demo.py", "--episodes", "2", "--steps", "3", "--eval-episodes", "1",
+           "--out", out]
+    return out, cmd, run(cmd)
+
+
+def test_demo_pipeline_at_toy_scale(demo_run):
+    out, _, proc = demo_run
+    summary = json.loads((out / "summary.json").read_text())
+    assert 0.0 <= summary["success_rate_pct"] <= 100.0 and summary["eval_episodes"] == 1
+    assert summary["ms_per_action"] > 0 and summary["params"] > 1e6
+    assert Path(summary["checkpoint"], "model.safetensors").is_file()
+    assert (out / "eval" / "eval_info.json").is_file() and (out / "logs" / "train.log").is_file()
+    assert "== Viper demo ==" in proc.stdout and "success rate" in proc.stdout
+
+
+def test_demo_second_run_reuses_dataset_and_policy(demo_run):
+    out, cmd, _ = demo_run
+    proc = run(cmd)
+    assert "reusing demonstrations" in proc.stdout and "reusing the trained policy" in proc.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["wall_s"]["record"] == 0 and summary["wall_s"]["train"] == 0
+
+
+def test_examples_record_train_and_control_loop(tmp_path):
+    data, ckpt = tmp_path / "data", tmp_path / "policy"
+    run([sys.executable, ROOT / "examples" / "record_dataset.py", "--task", "TransferCube-v0", "--episodes", "1",
+         "--root", data, "--image-size", "48", "64"])
+    run([sys.executable, ROOT / "examples" / "train_from_python.py", "--root", data, "--steps", "2", "--out", ckpt])
+    proc = run([sys.executable, ROOT / "examples" / "control_loop.py", "--checkpoint", ckpt])
+    assert "success" in proc.stdout or "failure" in proc.stdout
+
+
+def test_accelerate_launch_with_two_cpu_processes(tmp_path, tiny_dataset_root):
+    out = tmp_path / "train"
+    run([BIN / "accelerate", "launch", "--cpu", "--num_processes=2", "--num_machines=1", "--mixed_precision=no",
+         "--dynamo_backend=no", BIN / "lerobot-train", "--dataset.repo_id=local/tiny", f"--dataset.root={tiny_dataset_root}",
+         "--policy.type=viper", "--policy.push_to_hub=false", "--policy.device=cpu", "--policy.dim_model=32",
+         "--policy.n_heads=4", "--policy.dim_feedforward=64", "--policy.n_layers=2", "--policy.horizon=8",
+         "--policy.proprio_history=10", "--policy.image_history_frames=3", "--policy.image_history_stride=3",
+         "--policy.image_target_steps=[4,8]", "--steps=3", "--batch_size=2", "--num_workers=0", "--save_freq=3",
+         f"--output_dir={out}", "--wandb.enable=false"])
+    assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
+
+
+def test_presets_parse_with_lerobot(tmp_path):
+    """Every preset in configs/ is a valid lerobot-train --config_path file."""
+    code = ("import sys, draccus; from lerobot.configs.train import TrainPipelineConfig; "
+            "from lerobot.utils.import_utils import register_third_party_plugins; register_third_party_plugins(); "
+            "import lerobot_policy_viper; "
+            "from lerobot.configs import parser; "
+            "cfg = draccus.parse(TrainPipelineConfig, sys.argv[1], args=[]); "
+            "print(cfg.policy.type, cfg.steps, cfg.batch_size)")
+    for preset in sorted((ROOT / "configs").glob("*.json")):
+        proc = run([sys.executable, "-c", code, preset])
+        assert proc.stdout.startswith("viper"), preset

@@ -77,3 +77,27 @@ def test_presets_parse_with_lerobot(tmp_path):
     for preset in sorted((ROOT / "configs").glob("*.json")):
         proc = run([sys.executable, "-c", code, preset])
         assert proc.stdout.startswith("viper"), preset
+
+
+def test_act_and_diffusion_train_and_evaluate_in_the_same_harness(tmp_path):
+    """The README's ACT / DP commands, at toy scale: same dataset, same env, only --policy.type changes."""
+    data = tmp_path / "data"
+    run([BIN / "viper-record", "--task", "StackCube-v0", "--episodes", "1", "--seed", "1", "--root", data,
+         "--image-size", "64x96"])
+    common = ["--dataset.repo_id=local/viper_aloha", f"--dataset.root={data}", "--policy.push_to_hub=false",
+              "--policy.device=cpu", "--steps=2", "--batch_size=2", "--num_workers=0", "--save_freq=2",
+              "--wandb.enable=false"]
+    run([BIN / "lerobot-train", "--policy.type=act", "--policy.pretrained_backbone_weights=null",
+         "--policy.dim_model=64", "--policy.n_heads=4", "--policy.dim_feedforward=128", "--policy.chunk_size=10",
+         "--policy.n_action_steps=10", *common, f"--output_dir={tmp_path / 'act'}"])
+    run([BIN / "lerobot-train", "--policy.type=diffusion", "--policy.pretrained_backbone_weights=null",
+         "--policy.crop_shape=[56,84]", "--policy.horizon=16",
+         "--policy.n_action_steps=8", "--policy.down_dims=[32,64,128]", *common, f"--output_dir={tmp_path / 'dp'}"])
+    for name in ("act", "dp"):
+        out = tmp_path / f"eval_{name}"
+        run([BIN / "lerobot-eval", f"--policy.path={tmp_path / name / 'checkpoints' / 'last' / 'pretrained_model'}",
+             "--policy.device=cpu", "--env.type=viper_aloha", "--env.task=StackCube-v0", f"--env.recording={data}",
+             "--env.obs_type=all",
+             "--env.episode_length=20", "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false",
+             f"--output_dir={out}"])
+        assert (out / "eval_info.json").is_file()

@@ -146,7 +146,7 @@ def test_cli_writes_a_valid_report_and_plots(trained, tmp_path):
     assert len(rep["steps"]) == rep["summary"]["replans"] and 1 <= len(rep["steps"]) <= 60
     assert not rep["summary"]["success"] or len(rep["steps"]) < 60
     step = rep["steps"][10]
-    assert step["V_N"] > 0 and step["l"] > 0 and isinstance(step["eq10"], bool) and step["V_N_nominal"] > 0
+    assert step["V_N"] > 0 and step["l"] > 0 and isinstance(step["eq10"], bool)
     assert step["alpha"] == pytest.approx((rep["steps"][10]["V_N"] - rep["steps"][11]["V_N"]) / step["l"], rel=1e-6)
     assert step["eq10"] == (step["V_N"] - rep["steps"][11]["V_N"] >= rep["alpha"] * step["l"])
     assert [p["kind"] for p in rep["summary"]["perturbations"]] == ["push", "gripper"]

@@ -207,7 +207,7 @@ def analyse(checkpoint: str | Path, task: str, dataset: str | Path, perturbation
     report = StabilityReport(str(checkpoint), spec.name, seed, alpha, [asdict(p) for p in perturbations])
     for i, t in enumerate(plan_steps):
         last = i + 1 >= len(v)
-        report.steps.append({"step": t, "V_N": float(v[i]), "V_N_nominal": float(v_nom[min(i, len(v_nom) - 1)]),
+        report.steps.append({"step": t, "V_N": float(v[i]), "V_N_nominal": float(v_nom[i]) if i < len(v_nom) else None,
                              "l": float(l0[i]), "dV": None if last else float(v[i + 1] - v[i]),
                              "alpha": None if last or np.isnan(alphas[i]) else float(alphas[i]),
                              "eq10": None if last else bool(holds[i])})
@@ -222,8 +222,11 @@ def analyse(checkpoint: str | Path, task: str, dataset: str | Path, perturbation
         "fraction_eq10": float(holds.mean()) if holds.size else None,
         "alpha_min": float(finite.min()) if finite.size else None,
         "alpha_percentiles": {q: float(np.percentile(finite, q)) for q in (5, 25, 50, 75, 95)} if finite.size else {},
-        "perturbations": [asdict(perturbation_summary(v, at, end, band, window)) | {"kind": p.kind, "step": p.step}
-                          for p, at, end in zip(perturbations, starts, ends, strict=True)],
+        "perturbations": [
+            (asdict(perturbation_summary(v, at, end, band, window)) if at < len(v) else
+             {"at": None, "reached": False, "note": f"the episode ended at step {plan_steps[-1]} (success) before it"})
+            | {"kind": p.kind, "step": p.step}
+            for p, at, end in zip(perturbations, starts, ends, strict=True)],
         "reference": {"neighbours": reference.neighbours, "weights": reference.weights},
     }
     return report

@@ -54,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{ckpt}: success={s['success']} eq.10 holds on {100 * (s['fraction_eq10'] or 0):.0f}% of "
                   f"re-plans, alpha min {s['alpha_min']}, median {s['alpha_percentiles'].get(50)}")
             for p in s["perturbations"]:
+                if p["at"] is None:
+                    print(f"  {p['kind']}@{p['step']}: not applied, {p['note']}")
+                    continue
                 print(f"  {p['kind']}@{p['step']}: V_N {p['v_before']:.3f} -> peak {p['v_peak']:.3f} -> "
                       f"{p['v_min_after']:.3f}, back in the bounded region after {p['reentry_steps']} re-plans")
         args.out.mkdir(parents=True, exist_ok=True)

@@ -17,7 +17,7 @@ def plot_stability(reports: list[dict], path: str | Path) -> Path:
     for col, rep in enumerate(reports):
         steps = np.array([s["step"] for s in rep["steps"]])
         v = np.array([s["V_N"] for s in rep["steps"]])
-        v_nom = np.array([s["V_N_nominal"] for s in rep["steps"]])
+        v_nom = np.array([np.nan if s["V_N_nominal"] is None else s["V_N_nominal"] for s in rep["steps"]])
         band = rep["summary"]["bounded_region_band"]
         l0 = np.array([s["l"] for s in rep["steps"]])
         dv = np.array([np.nan if s["dV"] is None else s["dV"] for s in rep["steps"]])
@@ -28,10 +28,14 @@ def plot_stability(reports: list[dict], path: str | Path) -> Path:
         bottom.plot(steps, dv, color="tab:green", lw=1.2, label=r"$\Delta V_N(n) = V_N(n+1) - V_N(n)$")
         bottom.plot(steps, -rep["alpha"] * l0, color="tab:red", lw=1.2, label=rf"$-\alpha\,\ell(n)$, $\alpha$={rep['alpha']}")
         bottom.axhline(0, color="black", lw=0.5)
+        labelled = False
         for p, summary in zip(rep["perturbations"], rep["summary"]["perturbations"], strict=True):
             i = summary["at"]
+            if i is None:  # the episode ended before this perturbation
+                continue
             top.hlines((1 + band) * summary["v_before"], steps[i], steps[min(len(steps) - 1, i + 60)],
-                       color="grey", lw=1, label="bounded region" if i == rep["summary"]["perturbations"][0]["at"] else None)
+                       color="grey", lw=1, label=None if labelled else "bounded region")
+            labelled = True
             for ax in (top, bottom):
                 ax.axvline(p["step"], color="tab:orange", ls="--", lw=1)
             top.annotate(p["kind"], (p["step"], top.get_ylim()[1]), fontsize=8, color="tab:orange",

@@ -11,7 +11,7 @@ from .configuration_viper import ViperConfig
 
 compat_lerobot.install()
 
-from . import tasks  # noqa: E402  (registers the gym ids and the `viper_aloha` env type)
+from . import tasks  # noqa: E402, F401  (registers the gym ids and the `viper_aloha` env type)
 
 __all__ = ["ViperConfig"]
 __version__ = "0.1.0"

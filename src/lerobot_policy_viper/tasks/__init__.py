@@ -16,6 +16,6 @@ for _name in TASKS:
         gym.register(id=f"viper_aloha/{_name}", entry_point="lerobot_policy_viper.tasks.env:AlohaTaskEnv",
                      max_episode_steps=EPISODE_LENGTH, kwargs={"task": _name})
 
-from . import lerobot_env  # noqa: E402  (registers the LeRobot env type)
+from . import lerobot_env  # noqa: E402, F401  (registers the LeRobot env type)
 
 __all__ = ["AlohaTaskEnv", "TASKS", "Task", "get_task", "EPISODE_LENGTH"]

@@ -149,7 +149,7 @@ def _rollout(policy, pre, post, env: AlohaTaskEnv, seed: int, perturbations: lis
         for p in perturbations:
             if p.step == t:
                 p.apply(env)
-                obs = env._observation()
+                obs = env.observation()
         batch = pre(preprocess_observation(obs))
         with torch.inference_mode():
             action = policy.select_action(batch)

@@ -90,7 +90,7 @@ class AlohaTaskEnv(gym.Env):
             raise ValueError(
                 f"options['object_qpos'] must have shape ({self.task_spec.env_state_dim},), got {object_qpos.shape}.")
         self.sim.reset(object_qpos)
-        return self._observation(), {"is_success": False, "object_qpos": object_qpos.copy()}
+        return self.observation(), {"is_success": False, "object_qpos": object_qpos.copy()}
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64)
@@ -101,7 +101,7 @@ class AlohaTaskEnv(gym.Env):
         self.sim.step(action)
         reward = self.task_spec.reward(self.sim)
         success = reward == MAX_REWARD
-        return self._observation(), float(reward), success, False, {"is_success": success}
+        return self.observation(), float(reward), success, False, {"is_success": success}
 
     def render(self) -> np.ndarray:
         return self.sim.render(self.cameras[0], *self.visualization_size)
@@ -109,7 +109,8 @@ class AlohaTaskEnv(gym.Env):
     def close(self):
         self.sim.close()
 
-    def _observation(self) -> dict:
+    def observation(self) -> dict:
+        """The current observation (e.g. after changing the simulation state directly)."""
         obs = {"agent_pos": self.sim.agent_pos}
         if "pixels" in self.observation_space.spaces:
             obs["pixels"] = {c: self.sim.render(c, *self.image_size) for c in self.cameras}

@@ -1,7 +1,11 @@
 """The main job: record demonstrations, train Viper with lerobot-train, evaluate with lerobot-eval.
 
-    .venv/bin/python scripts/demo.py [--task TransferCube-v0] [--config configs/viper_cpu_state.json]
+    .venv/bin/python scripts/demo.py [--preset state|pixels] [--task TransferCube-v0] [--config FILE]
                                      [--episodes 50] [--eval-episodes 50] [--out outputs/demo] [--fresh]
+
+Presets: `state` (the default, `make demo`): object poses + joints, configs/viper_cpu_state.json;
+`pixels`: the top camera at 96x128 + joints, no object poses (configs/viper_cpu_pixels.json),
+written to outputs/demo_pixels unless --out is given.
 
 Every stage is the real command line (viper-record, lerobot-train, lerobot-eval). A second run
 reuses what the first one made (the dataset, a finished training run) unless --fresh is given or
@@ -20,6 +24,11 @@ from pathlib import Path
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
+PRESETS = {
+    "state": {"config": ROOT / "configs" / "viper_cpu_state.json", "image_size": "none", "out": ROOT / "outputs" / "demo"},
+    "pixels": {"config": ROOT / "configs" / "viper_cpu_pixels.json", "image_size": "96x128",
+               "out": ROOT / "outputs" / "demo_pixels"},
+}
 
 
 def run(cmd: list[str], log: Path) -> float:
@@ -141,19 +150,31 @@ def ms_per_action(ckpt: Path, task: str, data: Path, steps: int = 200) -> tuple[
     return 1000 * statistics.median(times), params
 
 
+def relative(path) -> str:
+    """A path relative to the project where it lies inside it (results never name this machine's paths)."""
+    path = Path(path).resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", choices=tuple(PRESETS), default="state",
+                    help="state: object poses + joints (default); pixels: 96x128 top camera + joints")
     ap.add_argument("--task", default="TransferCube-v0")
-    ap.add_argument("--config", default=str(ROOT / "configs" / "viper_cpu_state.json"))
+    ap.add_argument("--config", default=None, help="a lerobot-train config file (default: the preset's)")
     ap.add_argument("--episodes", type=int, default=50, help="demonstrations to record")
-    ap.add_argument("--image-size", default="none", help="HxW for a pixel preset, 'none' for state input")
+    ap.add_argument("--image-size", default=None, help="HxW of the camera, 'none' for state input (default: the preset's)")
     ap.add_argument("--steps", type=int, default=None, help="override the preset's training steps")
     ap.add_argument("--eval-episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0, help="first demonstration seed")
     ap.add_argument("--eval-seed", type=int, default=100_000, help="first evaluation seed (held out)")
-    ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "demo")
+    ap.add_argument("--out", type=Path, default=None, help="output folder (default: outputs/demo[_pixels])")
     ap.add_argument("--fresh", action="store_true", help="redo every stage")
     args = ap.parse_args()
+    preset = PRESETS[args.preset]
+    args.config = args.config or str(preset["config"])
+    args.image_size = args.image_size or preset["image_size"]
+    args.out = args.out or preset["out"]
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("MUJOCO_GL", "egl")
     start = time.perf_counter()
@@ -163,12 +184,12 @@ def main() -> int:
     ms, params = ms_per_action(ckpt, args.task, data)
     agg = info["overall"] if "overall" in info else info["aggregated"]
     success = agg["pc_success"]
-    summary = {"task": args.task, "config": str(args.config), "success_rate_pct": success,
+    summary = {"task": args.task, "preset": args.preset, "config": relative(args.config), "success_rate_pct": success,
                "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "ms_per_action": round(ms, 2),
                "params": params, "wall_s": {"record": round(t_rec), "train": round(t_train), "eval": round(t_eval),
                                             "total": round(time.perf_counter() - start)},
-               "checkpoint": str(ckpt), "eval_videos": str(args.out / "eval" / "videos"),
-               "logs": str(args.out / "logs")}
+               "checkpoint": relative(ckpt), "eval_videos": relative(args.out / "eval" / "videos"),
+               "logs": relative(args.out / "logs")}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     print("\n== Viper demo ==")
     print(f"task            {args.task} ({args.eval_episodes} held-out episodes, seeds {args.eval_seed}+)")

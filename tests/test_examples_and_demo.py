@@ -80,7 +80,10 @@ def test_presets_parse_with_lerobot(tmp_path):
 
 
 def test_act_and_diffusion_train_and_evaluate_in_the_same_harness(tmp_path):
-    """The README's ACT / DP commands, at toy scale: same dataset, same env, only --policy.type changes."""
+    """The README's ACT / DP commands, at toy scale: same dataset, same env, only --policy.type changes.
+
+    The camera recording holds no object poses, and the env gives none (pixels_agent_pos): every
+    policy sees the top camera and the joints only."""
     data = tmp_path / "data"
     run([BIN / "viper-record", "--task", "StackCube-v0", "--episodes", "1", "--seed", "1", "--root", data,
          "--image-size", "64x96"])
@@ -94,10 +97,12 @@ def test_act_and_diffusion_train_and_evaluate_in_the_same_harness(tmp_path):
          "--policy.crop_shape=[56,84]", "--policy.horizon=16",
          "--policy.n_action_steps=8", "--policy.down_dims=[32,64,128]", *common, f"--output_dir={tmp_path / 'dp'}"])
     for name in ("act", "dp"):
+        trained = json.loads((tmp_path / name / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+        assert sorted(trained["input_features"]) == ["observation.images.top", "observation.state"]
         out = tmp_path / f"eval_{name}"
         run([BIN / "lerobot-eval", f"--policy.path={tmp_path / name / 'checkpoints' / 'last' / 'pretrained_model'}",
              "--policy.device=cpu", "--env.type=viper_aloha", "--env.task=StackCube-v0", f"--env.recording={data}",
-             "--env.obs_type=all",
+             "--env.obs_type=pixels_agent_pos",
              "--env.episode_length=20", "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false",
              f"--output_dir={out}"])
         assert (out / "eval_info.json").is_file()

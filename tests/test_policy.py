@@ -9,6 +9,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.modeling_viper import ViperPolicy
+from torchvision.ops.misc import FrozenBatchNorm2d
 
 
 def make_policy(seed=0, **kw) -> ViperPolicy:
@@ -67,7 +68,8 @@ def test_forward_outputs_and_loss_terms(kind):
     batch = random_training_batch(cfg)
     loss, info = policy.forward(batch)
     assert loss.requires_grad and torch.isfinite(loss)
-    assert set(info) == {"loss", "action_l1", "state_l1", "extero_mse"}
+    diagnostics = {"extero_target_std"} if kind == "image" else set()
+    assert set(info) == {"loss", "action_l1", "state_l1", "extero_mse"} | diagnostics
     expect = cfg.action_loss_weight * info["action_l1"] + cfg.state_loss_weight * info["state_l1"] \
         + cfg.image_loss_weight * info["extero_mse"]
     assert info["loss"] == pytest.approx(expect, rel=1e-5)
@@ -105,7 +107,7 @@ def test_loss_is_masked_past_episode_end():
 
 
 def test_image_targets_are_detached_and_in_token_order():
-    policy = make_policy()
+    policy = make_policy().eval()  # running batch-norm statistics: a frame's features do not depend on the batch
     batch = random_training_batch(policy.config)
     _, _, ref, _ = policy.training_inputs(batch)
     assert not ref["extero"].requires_grad
@@ -187,7 +189,7 @@ def test_temporal_ensembling_runs_and_differs_from_plain_mu1():
 
 
 # ------------------------------------------------------------------------------ training
-@pytest.mark.parametrize(("kind", "steps", "ratio"), [("env", 150, 0.2), ("image", 40, 0.8)])
+@pytest.mark.parametrize(("kind", "steps", "ratio"), [("env", 150, 0.2), ("image", 60, 0.8)])
 def test_tiny_overfit_loss_falls(kind, steps, ratio):
     kw = {} if kind == "image" else {"image": None, "env_dim": 7}
     policy = make_policy(seed=1, **kw)
@@ -206,14 +208,84 @@ def test_tiny_overfit_loss_falls(kind, steps, ratio):
     assert info["extero_mse"] < ratio * first["extero_mse"]
 
 
-def test_backbone_stem_is_frozen_and_gets_its_own_lr():
-    policy = make_policy(optimizer_lr_backbone=3e-6)
+def test_backbone_without_weights_trains_whole_with_batch_norm():
+    policy = make_policy(optimizer_lr=3e-4)
+    cfg = policy.config
+    assert (cfg.freeze_backbone_stem, cfg.backbone_norm, cfg.optimizer_lr_backbone) == (False, "batch_norm", 3e-4)
+    assert all(p.requires_grad for p in policy.model.backbone.parameters())
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in policy.model.backbone.modules())
+    assert not any(isinstance(m, FrozenBatchNorm2d) for m in policy.model.backbone.modules())
+    gn = make_policy(backbone_norm="group_norm").model.backbone
+    norms = [m for m in gn.modules() if isinstance(m, (torch.nn.GroupNorm, torch.nn.BatchNorm2d))]
+    assert norms and all(isinstance(m, torch.nn.GroupNorm) and m.num_channels == 16 * m.num_groups for m in norms)
+
+
+@pytest.mark.parametrize(("norm", "floor"), [("batch_norm", 0.1), ("group_norm", None)])
+def test_image_term_collapse_on_unpredictable_frames(norm, floor):
+    """On random frames nothing is predictable, so the image term can only fall by collapsing the
+    backbone's features; BatchNorm's batch statistics keep the targets spread, GroupNorm's do not.
+    This is why `backbone_norm` defaults to batch_norm from scratch (and what `extero_target_std` shows)."""
+    policy = make_policy(seed=1, backbone_norm=norm)
+    policy.train()
+    batch = random_training_batch(policy.config, batch_size=4)
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(60):
+        loss, info = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    if floor is None:
+        assert info["extero_target_std"] < 0.01
+    else:
+        assert info["extero_target_std"] > floor
+
+
+def test_pretrained_backbone_defaults_are_the_papers(monkeypatch):
+    # The weights themselves are a hub download; the defaults they select are resolved in the config.
+    cfg = small_config(pretrained_backbone_weights="ResNet18_Weights.IMAGENET1K_V1", optimizer_lr=1e-4)
+    assert (cfg.freeze_backbone_stem, cfg.backbone_norm, cfg.optimizer_lr_backbone) == (True, "frozen_batch_norm", 1e-5)
+    monkeypatch.setattr(cfg, "pretrained_backbone_weights", None)  # same structure, no download
+    policy = ViperPolicy(cfg)
     frozen = [n for n, p in policy.model.backbone.named_parameters() if not p.requires_grad]
     assert frozen and all(n.startswith(("body.conv1", "body.bn1", "body.layer1")) for n in frozen)
+    assert any(isinstance(m, FrozenBatchNorm2d) for m in policy.model.backbone.modules())
     groups = policy.get_optim_params()
-    assert groups[1]["lr"] == 3e-6
+    assert groups[1]["lr"] == 1e-5
     assert sum(len(g["params"]) for g in groups) == sum(p.requires_grad for p in policy.parameters())
-    assert all(p.requires_grad for p in make_policy(freeze_backbone_stem=False).model.backbone.parameters())
+
+
+@pytest.mark.parametrize(
+    ("overrides", "fields"),
+    [
+        ({"freeze_backbone_stem": True}, "freeze_backbone_stem=True.*pretrained_backbone_weights=None"),
+        ({"backbone_norm": "frozen_batch_norm"}, "backbone_norm='frozen_batch_norm'.*pretrained_backbone_weights=None"),
+        ({"backbone_norm": "group_norm", "pretrained_backbone_weights": "ResNet18_Weights.IMAGENET1K_V1"},
+         "backbone_norm='group_norm'.*ResNet18_Weights.IMAGENET1K_V1"),
+        ({"backbone_norm": "layer_norm"}, "backbone_norm.*layer_norm"),
+    ],
+)
+def test_backbone_settings_that_cripple_it_are_refused(overrides, fields):
+    with pytest.raises(ValueError, match=fields):
+        small_config(**overrides)
+
+
+def test_ema_target_encoder_moves_slowly_and_alone():
+    policy = make_policy(image_target_encoder="ema", target_ema_decay=0.9, optimizer_lr=1e-2)
+    model = policy.model
+    assert model.target_backbone is not None
+    assert not any(p.requires_grad for p in model.target_backbone.parameters())
+    assert all(id(p) not in {id(q) for g in policy.get_optim_params() for q in g["params"]}
+               for p in model.target_backbone.parameters())
+    before = [p.clone() for p in model.target_backbone.parameters()]
+    opt = torch.optim.SGD([p for g in policy.get_optim_params() for p in g["params"]], lr=1e-2)
+    loss, _ = policy.forward(random_training_batch(policy.config))
+    loss.backward()
+    assert all(p.grad is None for p in model.target_backbone.parameters())
+    opt.step()
+    policy.update()  # what lerobot-train calls after the optimizer step
+    for old, new, online in zip(before, model.target_backbone.parameters(), model.backbone.parameters(), strict=True):
+        torch.testing.assert_close(new, 0.9 * old + 0.1 * online)
+    assert make_policy().model.target_backbone is None  # "online": the paper's targets
 
 
 # ------------------------------------------------------------------------------ ablations (Table II)
@@ -344,6 +416,8 @@ def test_nan_in_state_names_the_key():
         ({"state_loss_weight": -1.0}, "state_loss_weight.*-1.0"),
         ({"action_loss_weight": 0.0}, "action_loss_weight"),
         ({"scheduler": "linear"}, "linear"),
+        ({"image_target_encoder": "momentum"}, "image_target_encoder.*momentum"),
+        ({"target_ema_decay": 1.0}, "target_ema_decay.*1.0"),
         ({"temporal_ensemble_coeff": 0.01, "n_action_steps": 2}, "temporal"),
         ({"state_segments": (6, 1, 6)}, r"\(6, 1, 6\).*13.*14"),
     ],

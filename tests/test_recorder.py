@@ -39,13 +39,30 @@ def test_cli_records_a_dataset_lerobot_loads(recorded):
     assert ds.features["observation.images.top"]["shape"] == (48, 64, 3)
     assert ds.features["observation.images.top"]["dtype"] == "video"
     assert ds.features[OBS_STATE]["shape"] == (14,) and ds.features[ACTION]["shape"] == (14,)
-    assert ds.features[OBS_ENV_STATE]["shape"] == (14,)
+    assert OBS_ENV_STATE not in ds.features  # camera recordings hold no privileged object poses by default
     item = ds[10]
     assert item["observation.images.top"].shape == (3, 48, 64)
     assert item["task"].startswith("Place the blue cube")
     info = recording_info(root)
     assert info["render_profile"] == "fast" and info["image_size"] == [48, 64] and info["attempts"] == 2
+    assert info["env_state"] is False
     assert not any(p.name.startswith(".") for p in root.parent.iterdir())  # no staging left
+
+
+def test_env_state_is_opt_in_for_camera_recordings_and_always_in_state_ones(tmp_path):
+    with_poses = record_dataset(RecordingConfig(task="TransferCube-v0", episodes=1, root=tmp_path / "cam",
+                                                image_size=(32, 48), env_state=True), progress=False)
+    ds = LeRobotDataset("local/viper_aloha", root=with_poses.root)
+    assert ds.features[OBS_ENV_STATE]["shape"] == (7,) and "observation.images.top" in ds.features
+    record_dataset(RecordingConfig(task="TransferCube-v0", episodes=1, root=tmp_path / "state", image_size=None),
+                   progress=False)
+    assert OBS_ENV_STATE in LeRobotDataset("local/viper_aloha", root=tmp_path / "state").features
+    with pytest.raises(ValueError, match="env_state=True"):
+        RecordingConfig(task="TransferCube-v0", episodes=1, root=tmp_path / "x", image_size=None, env_state=False)
+    proc = run_cli("--task", "TransferCube-v0", "--episodes", "1", "--root", str(tmp_path / "cli"),
+                   "--image-size", "32x48", "--env-state")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert OBS_ENV_STATE in LeRobotDataset("local/viper_aloha", root=tmp_path / "cli").features
 
 
 def test_env_config_renders_as_the_recording(recorded):
@@ -54,6 +71,11 @@ def test_env_config_renders_as_the_recording(recorded):
     cfg = make_env_config("viper_aloha", task="StackCube-v0", recording=str(recorded[0]), render_profile="faithful")
     assert cfg.render_profile == "fast" and (cfg.observation_height, cfg.observation_width) == (48, 64)
     assert cfg.features["pixels/top"].shape == (48, 64, 3)
+    assert cfg.obs_type == "pixels_agent_pos" and "environment_state" not in cfg.features  # camera + joints only
+    (env,) = (e for suite in cfg.create_envs(n_envs=1, use_async_envs=False).values() for e in suite.values())
+    obs, _ = env.reset(seed=100_000)
+    assert set(obs) == {"pixels", "agent_pos"} and obs["pixels"]["top"].shape == (1, 48, 64, 3)
+    env.close()
     with pytest.raises(FileNotFoundError, match="viper_recording.json"):
         make_env_config("viper_aloha", task="StackCube-v0", recording=str(recorded[0].parent))
 

@@ -19,6 +19,9 @@ from lerobot.utils.constants import OBS_STATE
 
 RESNET_BACKBONES = ("resnet18", "resnet34", "resnet50")
 SCHEDULERS = ("none", "constant_with_warmup", "cosine_annealing_with_warmup")
+BACKBONE_NORMS = ("frozen_batch_norm", "batch_norm", "group_norm")
+IMAGE_TARGET_ENCODERS = ("online", "ema")
+PRETRAINED_BACKBONE_LR = 1e-5  # the paper's (and ACT's) learning rate for a pretrained backbone
 ALOHA_STATE_SEGMENTS = (6, 1, 6, 1)  # left arm, left gripper, right arm, right gripper
 
 
@@ -46,11 +49,24 @@ class ViperConfig(PreTrainedConfig):
             and penalised (eq. 5); at most `image_history_frames` of them, each in 1..N. Empty
             disables the exteroceptive prediction.
         vision_backbone: torchvision ResNet used for camera features (layer4 maps).
-        pretrained_backbone_weights: torchvision weights name, e.g. "ResNet18_Weights.IMAGENET1K_V1";
-            None (the default) trains from scratch and needs no download.
+        pretrained_backbone_weights: torchvision weights name, e.g. "ResNet18_Weights.IMAGENET1K_V1"
+            (the paper preset); None (the default) trains from scratch and needs no download.
         freeze_backbone_stem: freeze conv1, bn1 and layer1 of the backbone (as the release does).
-        frozen_batch_norm: use FrozenBatchNorm2d in the backbone (statistics never updated, as
-            in ACT/DETR and the release).
+            None (default) picks True with pretrained weights and False without; True without
+            pretrained weights is refused (it would freeze random filters).
+        backbone_norm: normalisation layers of the backbone: "frozen_batch_norm" (FrozenBatchNorm2d,
+            the ImageNet statistics kept fixed, as ACT/DETR and the release), "batch_norm" (trained
+            BatchNorm2d) or "group_norm" (GroupNorm, 16 channels per group, as LeRobot's Diffusion
+            Policy from scratch). None (default) picks "frozen_batch_norm" with pretrained weights
+            and "batch_norm" without. Why not GroupNorm from scratch: Viper's image term is
+            self-predictive (its targets come from the backbone), and BatchNorm's batch statistics
+            make every channel vary across the batch, so the targets cannot collapse to one
+            constant feature map; with GroupNorm they do (`extero_target_std` -> 0.001 in 60 steps
+            on random images), and on Transfer Cube camera data GroupNorm learnt the actions
+            slower (held-out action L1 0.43 vs 0.31 after 40 steps; configs/README.md). Viper's
+            BatchNorm batch is batch x history frames (80 images at batch 16), not a small one.
+            "frozen_batch_norm" without pretrained weights is refused (every layer would be the
+            identity); "group_norm" with them too (it would discard the ImageNet statistics).
         dim_model: transformer width.
         n_heads: attention heads.
         dim_feedforward: MLP hidden size.
@@ -71,6 +87,11 @@ class ViperConfig(PreTrainedConfig):
             affine) before the MSE. The targets are detached but come from the backbone being
             trained, so raw targets let it lower the image term just by shrinking all features;
             normalised targets remove that shortcut. False compares raw features (the release).
+        image_target_encoder: where the camera-feature targets of eq. 5 come from: "online" (the
+            backbone being trained, under no-grad; the paper) or "ema" (an exponential moving
+            average of it, updated after every optimizer step, as in BYOL/DINO: the targets drift
+            slowly, so the backbone cannot chase its own targets; a deviation from the paper).
+        target_ema_decay: decay of the "ema" target encoder (0.99: a time constant of ~100 steps).
         predict_states: predict future proprio states and image features besides the actions
             (False is Table II's "actions only" ablation).
         state_loss_weight: w1, L1 on future proprio states (release: 0.05).
@@ -79,7 +100,9 @@ class ViperConfig(PreTrainedConfig):
         temporal_ensemble_coeff: if set, ACT's temporal ensembling over the predicted chunks
             (for comparison only; the paper executes mu actions with no ensembling).
         optimizer_lr: AdamW learning rate (release: 1e-5).
-        optimizer_lr_backbone: backbone learning rate (release: 1e-5).
+        optimizer_lr_backbone: backbone learning rate. None (default) picks 1e-5 with pretrained
+            weights (the release) and `optimizer_lr` without (a backbone trained from scratch
+            learns at the model's rate).
         optimizer_weight_decay: AdamW weight decay (release: 1e-4).
         optimizer_grad_clip_norm: gradient clipping norm used by lerobot-train.
         scheduler: learning-rate schedule, one of "none" (the release), "constant_with_warmup",
@@ -107,8 +130,8 @@ class ViperConfig(PreTrainedConfig):
     # Vision backbone.
     vision_backbone: str = "resnet18"
     pretrained_backbone_weights: str | None = None
-    freeze_backbone_stem: bool = True
-    frozen_batch_norm: bool = True
+    freeze_backbone_stem: bool | None = None
+    backbone_norm: str | None = None
 
     # Transformer.
     dim_model: int = 512
@@ -131,13 +154,15 @@ class ViperConfig(PreTrainedConfig):
     image_loss_weight: float = 0.1
     action_loss_weight: float = 1.0
     normalize_image_targets: bool = True
+    image_target_encoder: str = "online"
+    target_ema_decay: float = 0.99
 
     # Inference.
     temporal_ensemble_coeff: float | None = None
 
     # Training presets.
     optimizer_lr: float = 1e-5
-    optimizer_lr_backbone: float = 1e-5
+    optimizer_lr_backbone: float | None = None
     optimizer_weight_decay: float = 1e-4
     optimizer_grad_clip_norm: float = 10.0
     scheduler: str = "none"
@@ -195,6 +220,7 @@ class ViperConfig(PreTrainedConfig):
                     f"`pretrained_backbone_weights` must name torchvision weights of {self.vision_backbone} "
                     f"(e.g. '{prefix}IMAGENET1K_V1') or be None, got {self.pretrained_backbone_weights!r}."
                 )
+        self._resolve_backbone_defaults()
         if self.dim_model % self.n_heads:
             raise ValueError(
                 f"`dim_model` ({self.dim_model}) must be divisible by `n_heads` ({self.n_heads})."
@@ -219,12 +245,48 @@ class ViperConfig(PreTrainedConfig):
                 "`n_action_steps` must be 1 with temporal ensembling (the policy is queried every step), "
                 f"got {self.n_action_steps}."
             )
+        if self.image_target_encoder not in IMAGE_TARGET_ENCODERS:
+            raise ValueError(
+                f"`image_target_encoder` must be one of {IMAGE_TARGET_ENCODERS}, got {self.image_target_encoder!r}."
+            )
+        if not 0.0 <= self.target_ema_decay < 1.0:
+            raise ValueError(f"`target_ema_decay` must be in [0, 1), got {self.target_ema_decay!r}.")
         if self.scheduler not in SCHEDULERS:
             raise ValueError(f"`scheduler` must be one of {SCHEDULERS}, got {self.scheduler!r}.")
-        if self.optimizer_lr <= 0 or self.optimizer_lr_backbone < 0:
+        if self.optimizer_lr <= 0 or self.optimizer_lr_backbone <= 0:
             raise ValueError(
                 f"learning rates must be positive, got optimizer_lr={self.optimizer_lr!r}, "
                 f"optimizer_lr_backbone={self.optimizer_lr_backbone!r}."
+            )
+
+    def _resolve_backbone_defaults(self) -> None:
+        """Backbone settings that are right with and without pretrained weights (see Args)."""
+        pretrained = self.pretrained_backbone_weights is not None
+        if self.freeze_backbone_stem is None:
+            self.freeze_backbone_stem = pretrained
+        if self.backbone_norm is None:
+            self.backbone_norm = "frozen_batch_norm" if pretrained else "batch_norm"
+        if self.optimizer_lr_backbone is None:
+            self.optimizer_lr_backbone = PRETRAINED_BACKBONE_LR if pretrained else self.optimizer_lr
+        if self.backbone_norm not in BACKBONE_NORMS:
+            raise ValueError(f"`backbone_norm` must be one of {BACKBONE_NORMS}, got {self.backbone_norm!r}.")
+        if not pretrained and self.freeze_backbone_stem:
+            raise ValueError(
+                "`freeze_backbone_stem=True` with `pretrained_backbone_weights=None` would freeze conv1, bn1 "
+                "and layer1 at their random initial values; set `freeze_backbone_stem=false` (or leave it "
+                "unset) or give pretrained weights."
+            )
+        if not pretrained and self.backbone_norm == "frozen_batch_norm":
+            raise ValueError(
+                "`backbone_norm='frozen_batch_norm'` with `pretrained_backbone_weights=None` makes every "
+                "normalisation layer the identity (random weights have no statistics to freeze); use "
+                "'batch_norm' (or leave it unset) or give pretrained weights."
+            )
+        if pretrained and self.backbone_norm == "group_norm":
+            raise ValueError(
+                f"`backbone_norm='group_norm'` with `pretrained_backbone_weights="
+                f"{self.pretrained_backbone_weights!r}` would discard the batch-norm statistics the weights "
+                "were trained with; use 'frozen_batch_norm' (or leave it unset) or train from scratch."
             )
 
     # ----------------------------------------------------------------- features

@@ -6,6 +6,7 @@ predicts x_pro(n+1..n+N), the exteroceptive features at the sparse steps k, and 
 The policy executes the first mu actions and re-plans (receding horizon).
 """
 
+import copy
 from collections import deque
 from pathlib import Path
 
@@ -54,13 +55,16 @@ class ProprioEncoder(nn.Module):
 
 
 class ImageBackbone(nn.Module):
-    """torchvision ResNet up to layer4: (B, 3, h, w) -> (B, C, h/32, w/32)."""
+    """torchvision ResNet up to layer4: (B, 3, h, w) -> (B, C, h/32, w/32).
+
+    Normalisation follows `config.backbone_norm`: FrozenBatchNorm2d (pretrained weights),
+    BatchNorm2d, or GroupNorm with 16 channels per group (from scratch, as LeRobot's DP).
+    """
 
     def __init__(self, config: ViperConfig):
         super().__init__()
-        norm_layer = FrozenBatchNorm2d if config.frozen_batch_norm else nn.BatchNorm2d
         resnet = getattr(torchvision.models, config.vision_backbone)(
-            weights=config.pretrained_backbone_weights, norm_layer=norm_layer
+            weights=config.pretrained_backbone_weights, norm_layer=NORM_LAYERS[config.backbone_norm]
         )
         self.out_channels = resnet.fc.in_features
         self.body = IntermediateLayerGetter(resnet, return_layers={"layer4": "feature_map"})
@@ -71,6 +75,14 @@ class ImageBackbone(nn.Module):
 
     def forward(self, images: Tensor) -> Tensor:
         return self.body(images)["feature_map"]
+
+
+def group_norm(channels: int) -> nn.GroupNorm:
+    """GroupNorm with 16 channels per group (LeRobot's Diffusion Policy's replacement for BN)."""
+    return nn.GroupNorm(num_groups=max(1, channels // 16), num_channels=channels)
+
+
+NORM_LAYERS = {"frozen_batch_norm": FrozenBatchNorm2d, "batch_norm": nn.BatchNorm2d, "group_norm": group_norm}
 
 
 def transformer_layer(config: ViperConfig) -> nn.TransformerEncoderLayer:
@@ -111,6 +123,12 @@ class ViperModel(nn.Module):
         if config.uses_images:
             self.n_cameras = len(config.image_features)
             self.backbone = ImageBackbone(config)
+            # Targets of eq. 5 from a slow copy of the backbone ("ema"), or from the backbone itself.
+            self.target_backbone = (
+                copy.deepcopy(self.backbone).requires_grad_(False)
+                if config.image_target_encoder == "ema" and config.predict_states
+                else None
+            )
             self.extero_channels = self.backbone.out_channels
             self.image_proj = nn.Linear(self.extero_channels, d)  # the release's 1x1 conv
             self.spatial_pos = ACTSinusoidalPositionEmbedding2d(d // 2)
@@ -127,11 +145,32 @@ class ViperModel(nn.Module):
         self.extero_head = nn.Linear(d, self.extero_channels) if self.n_targets else None
 
     # ---- exteroceptive encoding
-    def encode_images(self, images: Tensor) -> Tensor:
-        """(..., 3, h, w) normalised images -> (..., C, h', w') backbone feature maps."""
+    def encode_images(self, images: Tensor, target: bool = False) -> Tensor:
+        """(..., 3, h, w) normalised images -> (..., C, h', w') backbone feature maps.
+
+        target=True uses the target encoder of eq. 5's references (the EMA copy if configured).
+        """
+        backbone = self.target_backbone if target and self.target_backbone is not None else self.backbone
         lead = images.shape[:-3]
-        maps = self.backbone(images.flatten(0, -4))
+        maps = backbone(images.flatten(0, -4))
         return maps.unflatten(0, lead)
+
+    @staticmethod
+    def backbone_grid(image_hw) -> int:
+        """Number of layer4 positions h' * w' of a ResNet for an (h, w) image (stride 32, rounded up)."""
+        h, w = image_hw
+        return (-(-h // 32)) * (-(-w // 32))
+
+    @torch.no_grad()
+    def update_target_encoder(self) -> None:
+        """EMA step of the target backbone: theta_target <- d * theta_target + (1 - d) * theta."""
+        if self.target_backbone is None:
+            return
+        decay = self.config.target_ema_decay
+        for target, online in zip(self.target_backbone.parameters(), self.backbone.parameters(), strict=True):
+            target.lerp_(online, 1.0 - decay)
+        for target, online in zip(self.target_backbone.buffers(), self.backbone.buffers(), strict=True):
+            target.copy_(online)
 
     def extero_tokens(self, extero: Tensor) -> Tensor:
         """Exteroceptive input -> tokens (B, T_e, D).
@@ -235,6 +274,13 @@ def stage_costs(terms: dict[str, Tensor], config: ViperConfig) -> Tensor:
     return cost
 
 
+def target_spread(target: Tensor) -> float:
+    """Collapse indicator of the camera-feature targets (B, n_cam, M, h'w', C): the std over the
+    batch of every target entry, averaged. About 1 for informative layer-normalised targets; near 0
+    when the backbone maps every image to the same features (a collapsed image term)."""
+    return target.std(0).mean().item() if target.shape[0] > 1 else float("nan")
+
+
 def viper_loss(terms: dict[str, Tensor], valid: dict[str, Tensor], config: ViperConfig) -> tuple[Tensor, dict]:
     """J_N of eq. (7), averaged over the horizon and masked where the episode has ended."""
     weights = {"action": config.action_loss_weight, "state": config.state_loss_weight,
@@ -274,8 +320,8 @@ class ViperPolicy(PreTrainedPolicy):
 
     # ---- optimisation
     def get_optim_params(self) -> list[dict]:
-        backbone = [p for n, p in self.named_parameters() if n.startswith("model.backbone") and p.requires_grad]
-        rest = [p for n, p in self.named_parameters() if not n.startswith("model.backbone") and p.requires_grad]
+        backbone = [p for n, p in self.named_parameters() if n.startswith("model.backbone.") and p.requires_grad]
+        rest = [p for n, p in self.named_parameters() if not n.startswith("model.backbone.") and p.requires_grad]
         groups = [{"params": rest}]
         if backbone:
             groups.append({"params": backbone, "lr": self.config.optimizer_lr_backbone})
@@ -367,13 +413,8 @@ class ViperPolicy(PreTrainedPolicy):
             images = torch.stack([batch[k] for k in self._extero_keys], dim=1)  # (B, n_cam, T, 3, h, w)
             extero = self.model.encode_images(images[:, :, hist_idx])
             if self.model.n_targets:
-                with torch.no_grad():  # targets come from the same backbone, never trained through
-                    target = self.model.encode_images(images[:, :, target_idx])
-                target = target.flatten(-2).transpose(-1, -2)  # (B, n_cam, M, h'w', C)
-                if cfg.normalize_image_targets:
-                    target = F.layer_norm(target, target.shape[-1:])
-                ref["extero"] = target
                 pads = torch.stack([batch[f"{k}_is_pad"][:, target_idx] for k in self._extero_keys], 1)
+                ref["extero"] = self._image_targets(images[:, :, target_idx], ~pads)
                 valid["extero"] = ~pads.any(1)
         else:
             env = batch[OBS_ENV_STATE]
@@ -382,6 +423,21 @@ class ViperPolicy(PreTrainedPolicy):
             valid["extero"] = ~batch[f"{OBS_ENV_STATE}_is_pad"][:, target_idx]
         return state[:, :h], extero, ref, valid
 
+    @torch.no_grad()  # targets are never trained through (eq. 5's references)
+    def _image_targets(self, frames: Tensor, real: Tensor) -> Tensor:
+        """Target features (B, n_cam, M, h'w', C) of the target frames (B, n_cam, M, 3, h, w).
+
+        Only real frames (`real`, (B, n_cam, M)) go through the target encoder, so frames padded
+        past an episode's end never enter batch-norm statistics; padded entries stay zero (masked).
+        """
+        maps = self.model.encode_images(frames[real], target=True) if real.any() else None
+        c, hw = self.model.extero_channels, self.model.backbone_grid(frames.shape[-2:])
+        target = frames.new_zeros(*real.shape, hw, c)
+        if maps is not None:
+            feats = maps.flatten(-2).transpose(-1, -2)  # (V, h'w', C)
+            target[real] = F.layer_norm(feats, feats.shape[-1:]) if self.config.normalize_image_targets else feats
+        return target
+
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """Loss J_N (eq. 7) on a training batch; returns (loss, {term: float})."""
         state_history, extero, ref, valid = self.training_inputs(batch)
@@ -389,7 +445,13 @@ class ViperPolicy(PreTrainedPolicy):
         terms = cost_terms(pred, ref, self.config)
         loss, info = viper_loss(terms, valid, self.config)
         info["loss"] = loss.item()
+        if "extero" in ref and self.config.uses_images:
+            info["extero_target_std"] = target_spread(ref["extero"])
         return loss, info
+
+    def update(self) -> None:
+        """Called by lerobot-train after every optimizer step: moves the EMA target encoder."""
+        self.model.update_target_encoder()
 
     # ---- checkpoints
     @classmethod

@@ -30,6 +30,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--repo-id", default="local/viper_aloha", help="dataset repo id (default local/viper_aloha)")
     p.add_argument("--image-size", type=image_size, default=(480, 640),
                    help="top camera HxW, or 'none' for a state-only dataset (default 480x640)")
+    p.add_argument("--env-state", action=argparse.BooleanOptionalAction, default=None,
+                   help="store observation.environment_state (object poses); default: only in state-only "
+                        "recordings, since ACT/DP would use them as privileged input beside the camera")
     p.add_argument("--render-profile", choices=RENDER_PROFILES, default="fast",
                    help="faithful: gym-aloha's look; fast: no shadows/multisampling (default)")
     p.add_argument("--storage", choices=("video", "image"), default="video", help="camera storage (default video)")
@@ -44,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         cfg = RecordingConfig(task=args.task, episodes=args.episodes, root=args.root, repo_id=args.repo_id,
-                              image_size=args.image_size, render_profile=args.render_profile, seed=args.seed,
+                              image_size=args.image_size, env_state=args.env_state,
+                              render_profile=args.render_profile, seed=args.seed,
                               workers=args.workers, storage=args.storage, overwrite=args.overwrite,
                               max_attempts=args.max_attempts)
         summary = record_dataset(cfg)

@@ -35,13 +35,21 @@ RECORDING_INFO = "meta/viper_recording.json"  # how the dataset was made (render
 
 @dataclass
 class RecordingConfig:
-    """What to record. `image_size=None` records joints and object poses only (no rendering)."""
+    """What to record.
+
+    `image_size=None` records joints and object poses only (no rendering). A camera recording
+    (`image_size=(h, w)`) stores the top camera and the joints, and the object poses only with
+    `env_state=True`: LeRobot's ACT and Diffusion Policy use `observation.environment_state`
+    whenever a dataset has it, so a camera dataset without it is the one where every policy sees
+    the same inputs (camera + joints).
+    """
 
     task: str
     episodes: int
     root: Path
     repo_id: str = "local/viper_aloha"
     image_size: tuple[int, int] | None = (480, 640)
+    env_state: bool | None = None  # None: True without a camera, False with one
     render_profile: str = "fast"
     seed: int = 0
     workers: int = 1
@@ -62,6 +70,11 @@ class RecordingConfig:
             raise ValueError(f"`workers` must be >= 1, got {self.workers}.")
         if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 8):
             raise ValueError(f"`image_size` must be (height, width) >= 8, got {self.image_size}.")
+        if self.env_state is None:
+            self.env_state = self.image_size is None
+        if self.image_size is None and not self.env_state:
+            raise ValueError("A recording without a camera (image_size=None) needs env_state=True: it would "
+                             "hold no exteroceptive observation at all.")
 
     @property
     def attempt_limit(self) -> int:
@@ -87,13 +100,15 @@ class RecordingSummary:
         return self.frames / self.wall_s
 
 
-def dataset_features(task_name: str, image_size: tuple[int, int] | None, storage: str) -> dict:
+def dataset_features(task_name: str, image_size: tuple[int, int] | None, storage: str,
+                     env_state: bool = True) -> dict:
     task = get_task(task_name)
     features = {
         OBS_STATE: {"dtype": "float32", "shape": (14,), "names": list(JOINTS)},
-        OBS_ENV_STATE: {"dtype": "float32", "shape": (task.env_state_dim,), "names": None},
         ACTION: {"dtype": "float32", "shape": (14,), "names": list(JOINTS)},
     }
+    if env_state:
+        features[OBS_ENV_STATE] = {"dtype": "float32", "shape": (task.env_state_dim,), "names": None}
     if image_size is not None:
         features[f"{OBS_IMAGES}.{CAMERA}"] = {"dtype": storage, "shape": (*image_size, 3),
                                               "names": ["height", "width", "channels"]}
@@ -133,10 +148,11 @@ def _add_episode(ds: LeRobotDataset, ep: Episode, description: str) -> None:
     for t in range(len(ep.actions)):
         frame = {
             OBS_STATE: ep.states[t].astype(np.float32),
-            OBS_ENV_STATE: ep.env_states[t].astype(np.float32),
             ACTION: ep.actions[t].astype(np.float32),
             "task": description,
         }
+        if OBS_ENV_STATE in ds.features:
+            frame[OBS_ENV_STATE] = ep.env_states[t].astype(np.float32)
         if ep.images is not None:
             frame[f"{OBS_IMAGES}.{CAMERA}"] = ep.images[t]
         ds.add_frame(frame)
@@ -155,7 +171,7 @@ def record_dataset(cfg: RecordingConfig, progress: bool = True) -> RecordingSumm
     kept, attempts, frames, failed = 0, 0, 0, []
     try:
         ds = LeRobotDataset.create(cfg.repo_id, fps=FPS, root=staging, robot_type="aloha",
-                                   features=dataset_features(cfg.task, cfg.image_size, cfg.storage),
+                                   features=dataset_features(cfg.task, cfg.image_size, cfg.storage, cfg.env_state),
                                    use_videos=cfg.storage == "video")
         bar = tqdm(total=cfg.episodes, desc=f"recording {cfg.task}", unit="episode", disable=not progress)
         with contextlib.closing(_attempts(cfg)) as episodes:  # closing stops in-flight attempts

@@ -1,0 +1,234 @@
+"""Success versus training time on camera input: Viper's CPU camera preset and LeRobot's ACT, same
+data (50 scripted Transfer Cube demos, 96x128 top camera + joints, no object poses), same budget,
+same 50 held-out evaluation seeds (100000+), real `lerobot-train` and `lerobot-eval`.
+
+    .venv/bin/python benchmarks/camera_curve.py record  --out outputs/camera_curve
+    .venv/bin/python benchmarks/camera_curve.py train   --out outputs/camera_curve --policy viper
+    .venv/bin/python benchmarks/camera_curve.py train   --out outputs/camera_curve --policy act
+    .venv/bin/python benchmarks/camera_curve.py eval    --out outputs/camera_curve --policy viper
+    .venv/bin/python benchmarks/camera_curve.py eval    --out outputs/camera_curve --policy act
+    .venv/bin/python benchmarks/camera_curve.py report  --out outputs/camera_curve
+    .venv/bin/python benchmarks/camera_curve.py all     --out outputs/camera_curve   # the above, in order
+
+Checkpoints: `lerobot-train` saves every `--save-minutes` of training, expressed in steps through
+`--s-per-step` (measured on this machine beforehand and stated in the results); the wall-clock
+time at which each checkpoint appears is recorded too (`checkpoint_times.json`), and the curve
+uses it. Learning rates are constant after warm-up, so a checkpoint at 20 minutes is what 20
+minutes of training gives. Every stage resumes: an interrupted `train` continues with
+`lerobot-train --resume=true`, `eval` skips checkpoints already in the results file (JSONL, one
+line per evaluated checkpoint, appended as each finishes).
+"""
+
+import argparse
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+ROOT = Path(__file__).resolve().parents[1]
+TASK = "TransferCube-v0"
+EVAL_SEED = 100_000
+MARKS_MIN = (10, 20, 30, 45, 60)
+
+# CPU-sized configs, stated in the results. Viper: the camera preset; ACT: width 256, 4 encoder
+# layers, ResNet-18 from scratch (no download), its default chunk of 100 executed whole.
+POLICIES = {
+    "viper": {
+        "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}"],
+        "s_per_step": 2.5,
+    },
+    "act": {
+        "flags": ["--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false",
+                  "--policy.pretrained_backbone_weights=null", "--policy.dim_model=256",
+                  "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=4", "--policy.n_decoder_layers=1",
+                  "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4", "--batch_size=32",
+                  "--num_workers=2", "--seed=1000", "--log_freq=50", "--wandb.enable=false"],
+        "s_per_step": 1.4,
+    },
+}
+
+
+def env_vars() -> dict:
+    return {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "TOKENIZERS_PARALLELISM": "false"}
+
+
+def data_dir(out: Path) -> Path:
+    return out / "data" / "tc_cam96"
+
+
+def record(args) -> None:
+    if (data_dir(args.out) / "meta" / "info.json").is_file():
+        print(f"reusing {data_dir(args.out)}")
+        return
+    subprocess.run([str(BIN / "viper-record"), "--task", TASK, "--episodes", "50", "--root", str(data_dir(args.out)),
+                    "--image-size", "96x128", "--seed", "0"], check=True, env=env_vars())
+
+
+def save_every(args, policy: str) -> int:
+    return max(1, round(args.save_minutes * 60 / (args.s_per_step or POLICIES[policy]["s_per_step"])))
+
+
+def train(args) -> None:
+    """lerobot-train for `--budget-minutes`, checkpoint every `--save-minutes`; resumes."""
+    run = args.out / "train" / args.policy
+    times_file = run.parent / f"{args.policy}_checkpoint_times.json"
+    times = json.loads(times_file.read_text()) if times_file.is_file() else {}
+    every = save_every(args, args.policy)
+    total = every * math.ceil(args.budget_minutes / args.save_minutes)
+    last = run / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    if last.is_file():
+        if _budget_spent(args, times, total):
+            print(f"{args.policy}: training finished ({max(map(int, times))} steps, {max(times.values()) / 60:.1f} min)")
+            return
+        cmd = [str(BIN / "lerobot-train"), f"--config_path={last}", "--resume=true"]
+        print(f"{args.policy}: resuming at step {max(map(int, times), default=0)} of {total}")
+    else:
+        shutil.rmtree(run, ignore_errors=True)
+        times = {}
+        cmd = [str(BIN / "lerobot-train"), *POLICIES[args.policy]["flags"], f"--dataset.root={data_dir(args.out)}",
+               "--dataset.repo_id=local/viper_aloha", f"--output_dir={run}", f"--steps={total}",
+               f"--save_freq={every}", "--policy.device=cpu"]
+    offset = max(times.values(), default=0.0)
+    run.parent.mkdir(parents=True, exist_ok=True)
+    (run.parent / f"{args.policy}_command.txt").write_text(" ".join(cmd) + "\n")
+    start = time.perf_counter()
+    with open(run.parent / f"{args.policy}_train.log", "ab") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env_vars())
+        while proc.poll() is None:
+            time.sleep(5)
+            _note_checkpoints(run, times, offset, start, times_file)
+            if _budget_spent(args, times, total):  # the budget's last checkpoint is written: stop here
+                proc.terminate()
+                proc.wait()
+                return
+    _note_checkpoints(run, times, offset, start, times_file)
+    if proc.returncode:
+        raise SystemExit(f"lerobot-train failed ({proc.returncode}); see {run.parent / f'{args.policy}_train.log'}")
+
+
+def _budget_spent(args, times: dict, total: int) -> bool:
+    return bool(times) and (max(map(int, times)) >= total or max(times.values()) >= args.budget_minutes * 60)
+
+
+def _note_checkpoints(run: Path, times: dict, offset: float, start: float, times_file: Path) -> None:
+    ckpts = run / "checkpoints"
+    if not ckpts.is_dir():
+        return
+    for d in ckpts.iterdir():
+        if d.name.isdigit() and str(int(d.name)) not in times and (d / "training_state").is_dir():
+            times[str(int(d.name))] = round(offset + time.perf_counter() - start, 1)
+            times_file.write_text(json.dumps(times, indent=1))
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson 95% interval of a success rate k/n, in %."""
+    if n == 0:
+        return (0.0, 100.0)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (round(100 * max(0.0, centre - half), 1), round(100 * min(1.0, centre + half), 1))
+
+
+def evaluate(args) -> None:
+    """lerobot-eval of the checkpoints nearest each mark, appended to results.jsonl."""
+    results = args.out / "results.jsonl"
+    done = {(r["policy"], r["step"]) for r in map(json.loads, results.read_text().splitlines())} if results.is_file() else set()
+    times = json.loads((args.out / "train" / f"{args.policy}_checkpoint_times.json").read_text())
+    steps = sorted(map(int, times))
+    for mark in MARKS_MIN:
+        step = min(steps, key=lambda s: abs(times[str(s)] / 60 - mark))
+        if (args.policy, step) in done:
+            continue
+        ckpt = args.out / "train" / args.policy / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        out = args.out / "eval" / f"{args.policy}_{step:06d}"
+        shutil.rmtree(out, ignore_errors=True)
+        cmd = [str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=viper_aloha",
+               f"--env.task={TASK}", "--env.obs_type=pixels_agent_pos", f"--env.recording={data_dir(args.out)}",
+               f"--eval.n_episodes={args.episodes}", f"--eval.batch_size={args.eval_batch}",
+               "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={out}"]
+        out.parent.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        with open(out.parent / f"{args.policy}_{step:06d}.log", "wb") as log:
+            subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True, env=env_vars())
+        info = json.loads((out / "eval_info.json").read_text())
+        agg = info["overall"]
+        n = agg["n_episodes"]
+        k = round(agg["pc_success"] * n / 100)
+        row = {"policy": args.policy, "step": step, "mark_min": mark, "train_min": round(times[str(step)] / 60, 2),
+               "success_pct": round(100 * k / n, 1), "successes": k, "episodes": n, "wilson95_pct": wilson(k, n),
+               "avg_max_reward": agg.get("avg_max_reward"), "eval_seed": EVAL_SEED,
+               "eval_wall_s": round(time.perf_counter() - start), "note": args.note}
+        with open(results, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        print(row, flush=True)
+
+
+def report(args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in (args.out / "results.jsonl").read_text().splitlines()]
+    summary = {"task": TASK, "data": "50 scripted demos, 96x128 top camera + joints, no environment state",
+               "eval": f"{args.episodes} episodes, seeds {EVAL_SEED}+, lerobot-eval, env viper_aloha pixels_agent_pos",
+               "machine": f"{platform.machine()} {os.cpu_count()}-core CPU, no GPU", "policies": {}}
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for policy in POLICIES:
+        pts = sorted((r for r in rows if r["policy"] == policy), key=lambda r: r["train_min"])
+        if not pts:
+            continue
+        cmd_file = args.out / "train" / f"{policy}_command.txt"
+        summary["policies"][policy] = {"command": cmd_file.read_text().strip() if cmd_file.is_file() else None,
+                                       "points": pts}
+        x = [r["train_min"] for r in pts]
+        y = [r["success_pct"] for r in pts]
+        err = [[r["success_pct"] - r["wilson95_pct"][0] for r in pts], [r["wilson95_pct"][1] - r["success_pct"] for r in pts]]
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=policy)
+    ax.set_xlabel("training wall-clock (min, 2-core CPU)")
+    ax.set_ylabel(f"success % ({args.episodes} held-out seeds, Wilson 95%)")
+    ax.set_ylim(-2, 102)
+    ax.set_title(f"{TASK}, camera 96x128 + joints")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    dest = ROOT / "benchmarks" / "results" / "camera_curve"
+    dest.mkdir(parents=True, exist_ok=True)
+    fig.savefig(dest / "camera_curve.png", dpi=120)
+    (dest / "camera_curve.json").write_text(json.dumps(summary, indent=1))
+    print(f"wrote {dest / 'camera_curve.json'} and camera_curve.png")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("stage", choices=("record", "train", "eval", "report", "all"))
+    ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "camera_curve")
+    ap.add_argument("--policy", choices=tuple(POLICIES), default="viper")
+    ap.add_argument("--budget-minutes", type=float, default=60)
+    ap.add_argument("--save-minutes", type=float, default=5)
+    ap.add_argument("--s-per-step", type=float, default=None, help="measured s per step (default: per policy)")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--eval-batch", type=int, default=10)
+    ap.add_argument("--note", default="nothing else running")
+    args = ap.parse_args()
+    if args.stage in ("record", "all"):
+        record(args)
+    for policy in (POLICIES if args.stage == "all" else [args.policy]):
+        args.policy = policy
+        if args.stage in ("train", "all"):
+            train(args)
+        if args.stage in ("eval", "all"):
+            evaluate(args)
+    if args.stage in ("report", "all"):
+        report(args)
+
+
+if __name__ == "__main__":
+    main()

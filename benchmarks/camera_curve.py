@@ -186,8 +186,8 @@ def report(args) -> None:
         if not pts:
             continue
         cmd_file = args.out / "train" / f"{policy}_command.txt"
-        summary["policies"][policy] = {"command": cmd_file.read_text().strip() if cmd_file.is_file() else None,
-                                       "points": pts}
+        command = cmd_file.read_text().strip().replace(f"{ROOT}/", "") if cmd_file.is_file() else None
+        summary["policies"][policy] = {"command": command, "points": pts}
         x = [r["train_min"] for r in pts]
         y = [r["success_pct"] for r in pts]
         err = [[r["success_pct"] - r["wilson95_pct"][0] for r in pts], [r["wilson95_pct"][1] - r["success_pct"] for r in pts]]

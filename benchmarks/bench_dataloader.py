@@ -20,7 +20,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_policy_viper import compat_lerobot
 from lerobot_policy_viper.configuration_viper import ViperConfig
-from lerobot_policy_viper.synthetic import TOP_CAMERA, make_synthetic_dataset
+from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
 
 
 def samples_per_second(root, repo_id, delta, n_samples, num_workers):

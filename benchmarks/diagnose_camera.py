@@ -23,7 +23,6 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
-from lerobot_policy_viper.compat_lerobot import resolve_delta_timestamps
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.modeling_viper import ViperPolicy
 from lerobot_policy_viper.processor_viper import make_viper_pre_post_processors
@@ -65,7 +64,7 @@ def run_variant(args, name: str, overrides: dict) -> dict:
     torch.manual_seed(args.seed)
     meta = LeRobotDataset(args.repo_id, root=args.root).meta
     cfg = make_config(meta, overrides)
-    delta = resolve_delta_timestamps(cfg, meta)
+    delta = cfg.delta_timestamps(meta)
     episodes = list(range(meta.total_episodes))
     train_eps, val_eps = episodes[: -args.val_episodes], episodes[-args.val_episodes :]
     train = LeRobotDataset(args.repo_id, root=args.root, episodes=train_eps, delta_timestamps=delta,

@@ -20,7 +20,7 @@ def main():
     args = ap.parse_args()
 
     summary = record_dataset(RecordingConfig(task=args.task, episodes=args.episodes, root=args.root,
-                                             image_size=tuple(args.image_size), render_profile="fast"))
+                                             image_size=tuple(args.image_size)))
     print(f"kept {summary.kept}/{summary.attempts} attempts, {summary.frames_per_s:.0f} frames/s")
     ds = LeRobotDataset("local/viper_aloha", root=args.root)
     print(ds)

@@ -7,13 +7,28 @@ import argparse
 from pathlib import Path
 
 import torch
-from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import ACTION
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.modeling_viper import ViperPolicy
 from lerobot_policy_viper.processor_viper import make_viper_pre_post_processors
+
+REPO_ID = "local/viper_aloha"
+
+
+def make_config(meta) -> ViperConfig:
+    features = dataset_to_policy_features(meta.features)
+    outputs = {k: f for k, f in features.items() if k == ACTION}
+    inputs = {k: f for k, f in features.items() if k != ACTION}
+    return ViperConfig(input_features=inputs, output_features=outputs, device="cpu",
+                       dim_model=256, n_layers=4, dim_feedforward=1024, optimizer_lr=1e-4)
+
+
+def make_dataset(cfg: ViperConfig, root: Path, meta) -> LeRobotDataset:
+    # The policy's own data windows: dense proprio, only the camera frames it uses, N actions.
+    return LeRobotDataset(REPO_ID, root=root, delta_timestamps=cfg.delta_timestamps(meta))
 
 
 def main():
@@ -23,18 +38,12 @@ def main():
     ap.add_argument("--out", type=Path, default=Path("outputs/py_train"))
     args = ap.parse_args()
 
-    meta = LeRobotDataset("local/viper_aloha", root=args.root).meta
-    features = dataset_to_policy_features(meta.features)
-    outputs = {k: f for k, f in features.items() if k == "action"}
-    inputs = {k: f for k, f in features.items() if k != "action"}
-    cfg = ViperConfig(input_features=inputs, output_features=outputs, device="cpu",
-                      dim_model=256, n_layers=4, dim_feedforward=1024, optimizer_lr=1e-4)
+    meta = LeRobotDataset(REPO_ID, root=args.root).meta
+    cfg = make_config(meta)
     policy = ViperPolicy(cfg)
     pre, post = make_viper_pre_post_processors(cfg, dataset_stats=meta.stats)
-
-    # The policy's own data windows: dense proprio, only the camera frames it uses, N actions.
-    ds = LeRobotDataset("local/viper_aloha", root=args.root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
-    loader = torch.utils.data.DataLoader(ds, batch_size=16, shuffle=True, num_workers=2, drop_last=True)
+    loader = torch.utils.data.DataLoader(make_dataset(cfg, args.root, meta), batch_size=16, shuffle=True,
+                                         num_workers=2, drop_last=True)
     optim = torch.optim.AdamW(policy.get_optim_params(), lr=cfg.optimizer_lr, weight_decay=cfg.optimizer_weight_decay)
 
     step = 0
@@ -46,6 +55,7 @@ def main():
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer_grad_clip_norm)
             optim.step()
+            policy.update()  # the EMA target encoder, if configured (lerobot-train calls it too)
             if step % 20 == 0:
                 print(step, {k: round(v, 4) for k, v in info.items()})
             step += 1

@@ -105,8 +105,9 @@ def train(args, data: Path) -> tuple[Path, float]:
 def evaluate(args, ckpt: Path, data: Path) -> tuple[dict, float]:
     out = args.out / "eval"
     shutil.rmtree(out, ignore_errors=True)
-    policy_cfg = json.loads((ckpt / "config.json").read_text())
-    obs_type = "pixels_agent_pos" if any(k.startswith("observation.images") for k in policy_cfg["input_features"]) else "state"
+    from lerobot_policy_viper.tasks.closed_loop import obs_type_for
+
+    obs_type = obs_type_for(json.loads((ckpt / "config.json").read_text())["input_features"])
     cmd = [str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=viper_aloha",
            f"--env.task={args.task}", f"--env.obs_type={obs_type}", f"--env.recording={data}",
            f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={min(args.eval_episodes, 10)}",
@@ -117,37 +118,23 @@ def evaluate(args, ckpt: Path, data: Path) -> tuple[dict, float]:
 
 
 def ms_per_action(ckpt: Path, task: str, data: Path, steps: int = 200) -> tuple[float, int]:
-    """Median ms of `select_action` (preprocessing and postprocessing included) in one env."""
-    import gymnasium as gym
-    import torch
-    from lerobot.envs.utils import preprocess_observation
+    """Median ms of one closed-loop action (preprocess + select_action + postprocess) in one env."""
     from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_policy_viper.demos.recorder import recording_info
     from lerobot_policy_viper.modeling_viper import ViperPolicy
+    from lerobot_policy_viper.tasks.closed_loop import make_env, run_episode
+    from lerobot_policy_viper.tasks.recording import Recording
 
     policy = ViperPolicy.from_pretrained(ckpt)
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
-    info = recording_info(data)
-    obs_type = "pixels_agent_pos" if policy.config.uses_images else "state"
-    size = info["image_size"] or (480, 640)
-    env = gym.make(f"viper_aloha/{task}", obs_type=obs_type, render_profile=info["render_profile"],
-                   observation_height=size[0], observation_width=size[1])
-    obs, _ = env.reset(seed=10**6)
-    policy.reset()
-    times = []
-    for _ in range(steps):
-        batch = preprocess_observation(obs)
-        start = time.perf_counter()
-        with torch.inference_mode():
-            action = post(policy.select_action(pre(batch)))
-        times.append(time.perf_counter() - start)
-        obs, _, terminated, truncated, _ = env.step(action[0].numpy())
-        if terminated or truncated:
-            obs, _ = env.reset()
-            policy.reset()
+    env = make_env(task, policy.config.input_features, Recording.read(data))
+    times, seed = [], 10**6
+    while len(times) < steps:
+        times += run_episode(policy, pre, post, env, seed, max_steps=steps - len(times)).ms_per_action
+        seed += 1
+    env.close()
     params = sum(p.numel() for p in policy.parameters())
-    return 1000 * statistics.median(times), params
+    return statistics.median(times), params
 
 
 def relative(path) -> str:

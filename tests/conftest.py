@@ -1,26 +1,12 @@
-"""Shared fixtures: tiny real LeRobotDatasets written to a temp dir, and small Viper configs."""
+"""Shared fixtures (helpers are in helpers.py)."""
 
 import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import pytest
-import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
-from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
-
-from lerobot_policy_viper.configuration_viper import ViperConfig
-from lerobot_policy_viper.synthetic import TOP_CAMERA as IMG
-from lerobot_policy_viper.synthetic import make_synthetic_dataset
-
-H_IMG, W_IMG = 64, 96
-
-
-def make_tiny_dataset(root, n_episodes=3, with_images=True):
-    """A real LeRobotDataset (repo id local/tiny): 40-frame episodes, 64x96 top images."""
-    return make_synthetic_dataset(root, repo_id="local/tiny", n_episodes=n_episodes,
-                                  image_size=(H_IMG, W_IMG) if with_images else None)
+import pytest  # noqa: E402
+from helpers import make_tiny_dataset  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -28,43 +14,3 @@ def tiny_dataset_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("data") / "tiny"
     make_tiny_dataset(root)
     return root
-
-
-def features(state_dim=14, image=(3, H_IMG, W_IMG), env_dim=None):
-    inputs = {OBS_STATE: PolicyFeature(FeatureType.STATE, (state_dim,))}
-    if image:
-        inputs[IMG] = PolicyFeature(FeatureType.VISUAL, image)
-    if env_dim:
-        inputs[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (env_dim,))
-    return inputs, {ACTION: PolicyFeature(FeatureType.ACTION, (state_dim,))}
-
-
-def small_config(state_dim=14, image=(3, H_IMG, W_IMG), env_dim=None, **overrides) -> ViperConfig:
-    """A Viper config small enough for CPU tests (paper structure, tiny sizes)."""
-    inputs, outputs = features(state_dim, image, env_dim)
-    kw = dict(horizon=8, proprio_history=10, image_history_frames=3, image_history_stride=3,
-              image_target_steps=(4, 8), dim_model=32, n_heads=4, dim_feedforward=64, n_layers=2,
-              joint_embed_dim=8, dropout=0.0, device="cpu")
-    kw.update(overrides)
-    return ViperConfig(input_features=inputs, output_features=outputs, **kw)
-
-
-def random_training_batch(cfg: ViperConfig, batch_size=2, generator=None) -> dict[str, torch.Tensor]:
-    g = generator or torch.Generator().manual_seed(0)
-    s = cfg.robot_state_feature.shape[0]
-    w = len(cfg.state_observation_delta_indices)
-    batch = {
-        OBS_STATE: torch.randn(batch_size, w, s, generator=g),
-        f"{OBS_STATE}_is_pad": torch.zeros(batch_size, w, dtype=torch.bool),
-        ACTION: torch.randn(batch_size, cfg.horizon, cfg.action_feature.shape[0], generator=g),
-        f"{ACTION}_is_pad": torch.zeros(batch_size, cfg.horizon, dtype=torch.bool),
-    }
-    for key, ft in cfg.image_features.items():
-        t = len(cfg.image_observation_delta_indices)
-        batch[key] = torch.randn(batch_size, t, *ft.shape, generator=g)
-        batch[f"{key}_is_pad"] = torch.zeros(batch_size, t, dtype=torch.bool)
-    if cfg.env_state_feature is not None:
-        e = cfg.env_state_feature.shape[0]
-        batch[OBS_ENV_STATE] = torch.randn(batch_size, w, e, generator=g)
-        batch[f"{OBS_ENV_STATE}_is_pad"] = torch.zeros(batch_size, w, dtype=torch.bool)
-    return batch

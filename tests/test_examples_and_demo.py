@@ -1,22 +1,14 @@
 """The README's main job at toy scale, the examples, and multi-process training with accelerate."""
 
+import importlib.util
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from helpers import BIN, IMG, ROOT, run
 
-ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
-ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "TOKENIZERS_PARALLELISM": "false"}
-
-
-def run(cmd, timeout=900):
-    proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=ENV, timeout=timeout, cwd=ROOT)
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
-    return proc
+pytestmark = pytest.mark.slow  # every test here runs real command lines
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +42,28 @@ def test_examples_record_train_and_control_loop(tmp_path):
     run([sys.executable, ROOT / "examples" / "record_dataset.py", "--task", "TransferCube-v0", "--episodes", "1",
          "--root", data, "--image-size", "48", "64"])
     run([sys.executable, ROOT / "examples" / "train_from_python.py", "--root", data, "--steps", "2", "--out", ckpt])
-    proc = run([sys.executable, ROOT / "examples" / "control_loop.py", "--checkpoint", ckpt])
+    proc = run([sys.executable, ROOT / "examples" / "control_loop.py", "--checkpoint", ckpt, "--dataset", data])
     assert "success" in proc.stdout or "failure" in proc.stdout
+
+
+def test_train_from_python_example_gets_the_sparse_camera_window(tmp_path):
+    """The example binds LeRobot's names before anything else; its windows must still be Viper's
+    per-modality ones (10 camera frames, not the dense 100), whatever the import order."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_policy_viper.testing import make_synthetic_dataset
+
+    spec = importlib.util.spec_from_file_location("train_from_python", ROOT / "examples" / "train_from_python.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    root = tmp_path / "data"
+    make_synthetic_dataset(root, repo_id=example.REPO_ID, n_episodes=1, length=120, image_size=(32, 48))
+    meta = LeRobotDataset(example.REPO_ID, root=root).meta
+    cfg = example.make_config(meta)
+    ds = example.make_dataset(cfg, root, meta)
+    assert len(ds.delta_timestamps[IMG]) == len(cfg.image_observation_delta_indices) == 10
+    assert len(ds.delta_timestamps["observation.state"]) == len(cfg.state_observation_delta_indices) == 100
+    assert ds[60][IMG].shape[0] == 10
 
 
 def test_accelerate_launch_with_two_cpu_processes(tmp_path, tiny_dataset_root):

@@ -1,14 +1,11 @@
 """Viper inside real LeRobot: plugin discovery, data windows, lerobot-train, checkpoints."""
 
 import json
-import os
-import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
-from conftest import IMG, make_tiny_dataset, small_config
+from helpers import BIN, IMG, make_tiny_dataset, run, small_cli_flags, small_config
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
@@ -18,27 +15,8 @@ from lerobot_policy_viper import compat_lerobot
 from lerobot_policy_viper.modeling_viper import ViperPolicy
 from lerobot_policy_viper.processor_viper import make_viper_pre_post_processors
 
-VENV_BIN = Path(sys.executable).parent
-
-
-def small_cli_flags(cfg_overrides: dict | None = None) -> list[str]:
-    flags = {
-        "horizon": 8, "proprio_history": 10, "image_history_frames": 3, "image_history_stride": 3,
-        "image_target_steps": "[4,8]", "dim_model": 32, "n_heads": 4, "dim_feedforward": 64,
-        "n_layers": 2, "joint_embed_dim": 8, "device": "cpu", "push_to_hub": "false",
-    }
-    flags.update(cfg_overrides or {})
-    return [f"--policy.{k}={v}" for k, v in flags.items()]
-
-
-def run(cmd, **kw):
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, **kw)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
-    return proc
-
-
 # ------------------------------------------------------------------------------ discovery
+@pytest.mark.slow
 def test_plugin_discovery_in_a_fresh_interpreter():
     code = """
 from lerobot.configs.policies import PreTrainedConfig
@@ -163,6 +141,7 @@ def test_corrupt_checkpoint_is_rejected(tmp_path):
 
 
 # ------------------------------------------------------------------------------ lerobot-train
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["image", "env_state"])
 def test_lerobot_train_cli_writes_a_checkpoint_that_loads_and_acts(tmp_path, tiny_dataset_root, mode):
     root = tiny_dataset_root
@@ -170,7 +149,7 @@ def test_lerobot_train_cli_writes_a_checkpoint_that_loads_and_acts(tmp_path, tin
         root = tmp_path / "state_only"
         make_tiny_dataset(root, n_episodes=2, with_images=False)
     out = tmp_path / "train"
-    run([str(VENV_BIN / "lerobot-train"), "--dataset.repo_id=local/tiny", f"--dataset.root={root}",
+    run([BIN / "lerobot-train", "--dataset.repo_id=local/tiny", f"--dataset.root={root}",
          "--policy.type=viper", *small_cli_flags(), "--steps=4", "--batch_size=2", "--num_workers=0",
          "--save_freq=4", "--log_freq=2", f"--output_dir={out}", "--wandb.enable=false"])
     ckpt = out / "checkpoints" / "last" / "pretrained_model"

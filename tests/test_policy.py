@@ -4,7 +4,7 @@ import copy
 
 import pytest
 import torch
-from conftest import IMG, random_training_batch, small_config
+from helpers import IMG, random_training_batch, small_config
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_policy_viper.configuration_viper import ViperConfig

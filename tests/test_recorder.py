@@ -1,25 +1,24 @@
 """viper-record: a real LeRobotDataset on disk, deterministic, never half-written."""
 
-import os
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from lerobot_policy_viper.demos.recorder import RecordingConfig, record_dataset, recording_info
+from helpers import BIN, SUBPROCESS_ENV, run
 
-VIPER_RECORD = str(Path(sys.executable).parent / "viper-record")
-ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
+from lerobot_policy_viper.demos.recorder import RecordingConfig, record_dataset
+from lerobot_policy_viper.tasks.recording import Recording
+
+VIPER_RECORD = BIN / "viper-record"
 
 
-def run_cli(*args, **kw):
-    return subprocess.run([VIPER_RECORD, *args], capture_output=True, text=True, env=ENV, timeout=600, **kw)
+def run_cli(*args):
+    return run([VIPER_RECORD, *args], check=False)
 
 
 @pytest.fixture(scope="module")
@@ -31,6 +30,7 @@ def recorded(tmp_path_factory):
     return root, proc
 
 
+@pytest.mark.slow
 def test_cli_records_a_dataset_lerobot_loads(recorded):
     root, proc = recorded
     assert "kept 2 of 2 attempts" in proc.stdout
@@ -43,12 +43,12 @@ def test_cli_records_a_dataset_lerobot_loads(recorded):
     item = ds[10]
     assert item["observation.images.top"].shape == (3, 48, 64)
     assert item["task"].startswith("Place the blue cube")
-    info = recording_info(root)
-    assert info["render_profile"] == "fast" and info["image_size"] == [48, 64] and info["attempts"] == 2
-    assert info["env_state"] is False
+    rec = Recording.read(root)
+    assert (rec.task, rec.render_profile, rec.image_size, rec.env_state, rec.fps) == ("StackCube-v0", "fast", (48, 64), False, 50)
     assert not any(p.name.startswith(".") for p in root.parent.iterdir())  # no staging left
 
 
+@pytest.mark.slow
 def test_env_state_is_opt_in_for_camera_recordings_and_always_in_state_ones(tmp_path):
     with_poses = record_dataset(RecordingConfig(task="TransferCube-v0", episodes=1, root=tmp_path / "cam",
                                                 image_size=(32, 48), env_state=True), progress=False)
@@ -65,11 +65,21 @@ def test_env_state_is_opt_in_for_camera_recordings_and_always_in_state_ones(tmp_
     assert OBS_ENV_STATE in LeRobotDataset("local/viper_aloha", root=tmp_path / "cli").features
 
 
+@pytest.mark.slow
 def test_env_config_renders_as_the_recording(recorded):
     from lerobot.envs.factory import make_env_config
 
-    cfg = make_env_config("viper_aloha", task="StackCube-v0", recording=str(recorded[0]), render_profile="faithful")
+    cfg = make_env_config("viper_aloha", task="StackCube-v0", recording=str(recorded[0]))
     assert cfg.render_profile == "fast" and (cfg.observation_height, cfg.observation_width) == (48, 64)
+    agreeing = make_env_config("viper_aloha", task="StackCube-v0", recording=str(recorded[0]), render_profile="fast",
+                               observation_height=48)
+    assert agreeing.observation_width == 64
+    with pytest.raises(ValueError, match="render_profile='faithful' disagrees with the recording.*'fast'"):
+        make_env_config("viper_aloha", task="StackCube-v0", recording=str(recorded[0]), render_profile="faithful")
+    with pytest.raises(ValueError, match="observation_height=96 disagrees.*48"):
+        make_env_config("viper_aloha", task="StackCube-v0", recording=str(recorded[0]), observation_height=96)
+    plain = make_env_config("viper_aloha", task="StackCube-v0")
+    assert (plain.render_profile, plain.observation_height, plain.observation_width) == ("fast", 480, 640)
     assert cfg.features["pixels/top"].shape == (48, 64, 3)
     assert cfg.obs_type == "pixels_agent_pos" and "environment_state" not in cfg.features  # camera + joints only
     (env,) = (e for suite in cfg.create_envs(n_envs=1, use_async_envs=False).values() for e in suite.values())
@@ -80,6 +90,7 @@ def test_env_config_renders_as_the_recording(recorded):
         make_env_config("viper_aloha", task="StackCube-v0", recording=str(recorded[0].parent))
 
 
+@pytest.mark.slow
 def test_cli_refuses_to_overwrite(recorded):
     root, _ = recorded
     before = sorted(p.relative_to(root) for p in root.rglob("*"))
@@ -88,17 +99,19 @@ def test_cli_refuses_to_overwrite(recorded):
     assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
 
 
+@pytest.mark.slow
 def test_cli_unknown_task_lists_valid_ones(tmp_path):
     proc = run_cli("--task", "Stack", "--episodes", "1", "--root", str(tmp_path / "x"))
     assert proc.returncode == 2 and "StackCube-v0" in proc.stderr and "TransferCube-v0" in proc.stderr
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_interrupted_run_leaves_nothing_and_says_how_to_restart(tmp_path):
     root = tmp_path / "ds"
     proc = subprocess.Popen([VIPER_RECORD, "--task", "TransferCube-v0", "--episodes", "20", "--root", str(root),
                              "--image-size", "48x64"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=ENV)
+                            env=SUBPROCESS_ENV)
     staging = tmp_path / ".ds.partial"
     deadline = time.time() + 120
     while not (staging / "meta").exists() and time.time() < deadline:
@@ -124,6 +137,7 @@ def _table(root):
     return np.stack([ds.hf_dataset[k] for k in (OBS_STATE, ACTION, OBS_ENV_STATE)])
 
 
+@pytest.mark.slow
 def test_deterministic_for_a_seed_whatever_the_workers(tmp_path):
     common = dict(task="StackCube-v0", episodes=2, image_size=None, seed=0)
     a = record_dataset(RecordingConfig(root=tmp_path / "a", workers=1, **common), progress=False)

@@ -1,29 +1,26 @@
 """Stability analysis: hand-checked Lyapunov quantities, the monitor, references, the CLI."""
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from conftest import small_config
+from helpers import BIN, random_training_batch, run, small_config
 
 from lerobot_policy_viper.modeling_viper import ViperPolicy
 from lerobot_policy_viper.stability.analysis import Perturbation, analyse
+from lerobot_policy_viper.modeling_viper import cost_terms, stage_costs, viper_loss
+from lerobot_policy_viper.stability.analysis import paired
 from lerobot_policy_viper.stability.lyapunov import (
     alpha_estimates,
     decrease_holds,
+    first_stages,
+    segments,
     stage_cost_sequence,
     value_function,
 )
 from lerobot_policy_viper.stability.monitor import StabilityMonitor
 from lerobot_policy_viper.stability.reference import Demonstrations, build_reference, resample
-
-BIN = Path(sys.executable).parent
-ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
 
 
 def test_linear_system_tracked_by_an_exact_predictor_matches_hand_computation():
@@ -59,6 +56,47 @@ def test_non_decreasing_value_function_is_flagged():
     np.testing.assert_allclose(alpha_estimates(v, l0), [2.0, -1.0, -3.0, 1.0])
     with pytest.raises(ValueError, match="alpha"):
         decrease_holds(v, l0, alpha=1.5)
+
+
+def test_value_function_is_n_times_the_training_loss():
+    """V_N weighs the image term as J_N does (the loss averages it over its M sparse steps, the
+    states and actions over N): sum_k l(n+k) = N * J_N on the same prediction."""
+    cfg = small_config()
+    policy = ViperPolicy(cfg)
+    batch = random_training_batch(cfg, batch_size=3)
+    hist, extero, ref, valid = policy.training_inputs(batch)
+    with torch.no_grad():
+        terms = cost_terms(policy.model(hist, extero), ref, cfg)
+    loss, _ = viper_loss(terms, {k: torch.ones_like(v, dtype=torch.bool) for k, v in terms.items()}, cfg)
+    v_n = stage_costs(terms, cfg).sum(1).mean()
+    torch.testing.assert_close(v_n, cfg.horizon * loss)
+
+
+def test_eq10_with_mu_compares_the_first_mu_stage_costs():
+    costs = np.array([[1.0, 1.0, 1.0, 1.0], [0.5, 0.5, 0.5, 0.5], [0.4, 0.4, 0.4, 0.4]])
+    v = value_function(costs)  # 4.0, 2.0, 1.6
+    np.testing.assert_allclose(first_stages(costs, 1), [1.0, 0.5, 0.4])
+    np.testing.assert_allclose(first_stages(costs, 3), [3.0, 1.5, 1.2])
+    np.testing.assert_allclose(alpha_estimates(v, first_stages(costs, 3)), [2.0 / 3.0, 0.4 / 1.5])
+    # With mu = 3 the decrease 4.0 -> 2.0 must pay for three stages (alpha 0.5 * 3.0 = 1.5): it holds;
+    # 2.0 -> 1.6 must pay 0.5 * 1.5 = 0.75: it does not, although it would for l(n) alone (0.25).
+    np.testing.assert_array_equal(decrease_holds(v, first_stages(costs, 3), 0.5), [True, False])
+    np.testing.assert_array_equal(decrease_holds(v, first_stages(costs, 1), 0.5), [True, True])
+
+
+def test_stage_pairing_nmpc_puts_the_measured_state_at_k0():
+    plan = {"state": torch.arange(12.0).view(1, 4, 3), "action": torch.zeros(1, 4, 3)}
+    measured = torch.full((1, 3), -1.0)
+    nmpc = paired(plan, measured, "nmpc")
+    torch.testing.assert_close(nmpc["state"][0, 0], measured[0])
+    torch.testing.assert_close(nmpc["state"][0, 1:], plan["state"][0, :3])  # x_hat(n+1..n+N-1) at k = 1..N-1
+    assert paired(plan, measured, "shifted")["state"] is plan["state"]
+
+
+def test_perturbation_segments_in_any_order_and_within_one_replan():
+    assert segments([10, 30], 50) == [30, 50]
+    assert segments([30, 10], 50) == [50, 30]  # given out of order: each still ends at the next one in time
+    assert segments([10, 10, 30], 50) == [30, 30, 50]  # two within one re-plan share an interval
 
 
 def _plans(cfg, drift):
@@ -126,20 +164,17 @@ def trained(tmp_path_factory):
          "--policy.dim_feedforward=64", "--policy.n_layers=2", "--steps=3", "--batch_size=4", "--num_workers=0",
          "--save_freq=3", f"--output_dir={out}", "--wandb.enable=false"],
     ):
-        proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=ENV, timeout=600)
-        assert proc.returncode == 0, proc.stderr[-3000:]
+        run(cmd)
     return out / "checkpoints" / "last" / "pretrained_model", data
 
 
+@pytest.mark.slow
 def test_cli_writes_a_valid_report_and_plots(trained, tmp_path):
     ckpt, data = trained
     out = tmp_path / "stab"
-    proc = subprocess.run(
-        [str(BIN / "viper-stability"), "rollout", "--checkpoint", str(ckpt), "--checkpoint", str(ckpt),
-         "--task", "TransferCube-v0", "--dataset", str(data), "--perturb", "push:20:0:0.03,0,0",
-         "--perturb", "gripper:40:right:10", "--steps", "60", "--out", str(out)],
-        capture_output=True, text=True, env=ENV, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    run([BIN / "viper-stability", "rollout", "--checkpoint", ckpt, "--checkpoint", ckpt, "--task", "TransferCube-v0",
+         "--dataset", data, "--perturb", "push:20:0:0.03,0,0", "--perturb", "gripper:40:right:10", "--steps", "60",
+         "--out", out])
     reports = json.loads((out / "report.json").read_text())
     assert len(reports) == 2
     rep = reports[0]
@@ -154,10 +189,8 @@ def test_cli_writes_a_valid_report_and_plots(trained, tmp_path):
     assert set(rep["summary"]["alpha_percentiles"]) == {"5", "25", "50", "75", "95"}
     png = (out / "stability.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
-    proc = subprocess.run([str(BIN / "viper-stability"), "layers", "--checkpoint", str(ckpt), "--dataset", str(data),
-                           "--index", "100", "--out", str(out / "fig4.png")],
-                          capture_output=True, text=True, env=ENV, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    run([BIN / "viper-stability", "layers", "--checkpoint", ckpt, "--dataset", data, "--index", "100",
+         "--out", out / "fig4.png"])
     assert (out / "fig4.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -166,20 +199,45 @@ def test_perturbations_act_on_the_simulation():
 
     env = AlohaTaskEnv("StackCube-v0", obs_type="state")
     env.reset(seed=3)
-    before = env.sim.object_qpos.copy()
-    Perturbation("push", 5, 1, (0.05, -0.02, 0.0)).apply(env)
+    for _ in range(5):  # the arms move towards the first action: non-zero joint velocities
+        env.step(env.action_space.sample())
+    before, qvel = env.sim.object_qpos.copy(), env.sim.data.qvel.copy()
+    assert Perturbation("push", 5, 1, (0.05, -0.02, 0.0)).apply(env)
     np.testing.assert_allclose(env.sim.object_qpos[7:10] - before[7:10], [0.05, -0.02, 0.0])
     np.testing.assert_array_equal(env.sim.object_qpos[:7], before[:7])
+    np.testing.assert_array_equal(env.sim.data.qvel[:16], qvel[:16])  # the robot keeps its velocities
+    assert np.abs(qvel[:16]).max() > 0 and not env.sim.data.qvel[22:28].any()  # the pushed object stops
     arm = env.sim.agent_pos.copy()
     Perturbation("joints", 5, "right", (0.1,)).apply(env)
     np.testing.assert_allclose(env.sim.agent_pos[7:13] - arm[7:13], 0.1)
     hold = Perturbation("gripper", 5, "left", duration=3)
     action = np.zeros(14)
     assert hold.override(6, action)[6] == 1.0 and hold.override(8, action)[6] == 0.0
-    with pytest.raises(ValueError, match="object index < 2"):
+    with pytest.raises(ValueError, match=r"object index must be in 0\.\.1, got 4"):
         Perturbation("push", 5, 4).apply(env)
 
 
+@pytest.mark.slow
+@pytest.mark.slow
+def test_out_of_order_and_same_replan_perturbations_are_analysed(trained):
+    """Before: the interval ends were sorted but zipped with unsorted starts -> an empty slice and
+    a ValueError from np.argmax."""
+    ckpt, data = trained
+    rep = analyse(ckpt, "TransferCube-v0", data, [Perturbation("joints", 30, "left", (0.1,)),
+                                                  Perturbation("push", 10, 0, (0.02, 0, 0)),
+                                                  Perturbation("joints", 30, "right", (0.1,))], max_steps=50)
+    kinds = [(p["kind"], p["step"]) for p in rep.summary["perturbations"]]
+    assert kinds == [("joints", 30), ("push", 10), ("joints", 30)]
+    assert all(p["at"] is not None and p["v_peak"] >= 0 for p in rep.summary["perturbations"])
+    assert (rep.summary["alignment"], rep.summary["pairing"], rep.summary["mu"]) == ("none", "nmpc", 1)
+    phase = analyse(ckpt, "TransferCube-v0", data, [], max_steps=30, alignment="phase", pairing="shifted", mu=2)
+    assert (phase.summary["alignment"], phase.summary["pairing"], phase.summary["mu"]) == ("phase", "shifted", 2)
+    assert phase.summary["replans"] == 15  # mu = 2: a re-plan every other step
+    with pytest.raises(ValueError, match="Unknown alignment 'clock'"):
+        analyse(ckpt, "TransferCube-v0", data, [], alignment="clock")
+
+
+@pytest.mark.slow
 def test_clear_errors(trained, tmp_path):
     ckpt, data = trained
     with pytest.raises(ValueError, match="past the episode's end"):

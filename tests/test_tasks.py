@@ -61,6 +61,7 @@ def test_seeded_resets_are_deterministic_and_within_ranges(task):
             assert xr[0] <= x <= xr[1] and yr[0] <= y <= yr[1] and z == 0.05
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ALL)
 def test_scripted_policy_reaches_reward_stages_in_order(task):
     ep = record_episode(small_env(task, obs_type="state"), GOOD_SEED[task])
@@ -113,6 +114,7 @@ def test_contact_checks_ignore_pair_order():
     assert frozenset(("blue_box", "red_box")) in contacts and frozenset(("red_box", "blue_box")) in contacts
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("ours", "theirs"), [("TransferCube-v0", "AlohaTransferCube-v0"),
                                                ("Insertion-v0", "AlohaInsertion-v0")])
 def test_same_joint_commands_give_the_same_qpos_as_gym_aloha(ours, theirs):
@@ -154,6 +156,7 @@ def test_render_profiles_differ_and_only_requested_cameras_are_drawn():
     np.testing.assert_array_equal(a["agent_pos"], b["agent_pos"])
 
 
+@pytest.mark.slow
 def test_env_pickles_with_its_state_and_runs_in_async_vector_env():
     env = small_env("StackCube-v0", obs_type="state")
     obs, _ = env.reset(seed=2)
@@ -174,6 +177,7 @@ def test_env_pickles_with_its_state_and_runs_in_async_vector_env():
         vec.close()
 
 
+@pytest.mark.slow
 def test_lerobot_async_vector_env():
     cfg = make_env_config("viper_aloha", task="TransferCube-v0", obs_type="state")
     vec = next(iter(next(iter(cfg.create_envs(n_envs=2, use_async_envs=True).values())).values()))
@@ -217,3 +221,56 @@ def test_lerobot_env_type_builds_vector_envs():
     assert vec.call("task")[0] == "CubeStorage-v0" and "container" in vec.call("task_description")[0]
     state_cfg = make_env_config("viper_aloha", task="Insertion-v0", obs_type="state")
     assert state_cfg.features["environment_state"].shape == (14,)
+
+
+# ------------------------------------------------------------------------------ one set of constants
+def test_constants_are_defined_once_and_agree():
+    from lerobot_policy_viper.demos.recorder import RecordingConfig
+    from lerobot_policy_viper.tasks.constants import CONTROL_DT, CONTROL_FPS, DEFAULT_RENDER_PROFILE, EPISODE_STEPS
+
+    env = AlohaTaskEnv("TransferCube-v0", obs_type="state")
+    assert env.metadata["render_fps"] == CONTROL_FPS == round(1 / CONTROL_DT) == 50
+    assert env.render_profile == DEFAULT_RENDER_PROFILE == make_env_config("viper_aloha").render_profile
+    assert RecordingConfig(task="TransferCube-v0", episodes=1, root="x").render_profile == DEFAULT_RENDER_PROFILE
+    assert gym.spec("viper_aloha/TransferCube-v0").max_episode_steps == EPISODE_STEPS
+    assert make_env_config("viper_aloha").episode_length == EPISODE_STEPS
+    assert np.isinf(env.observation_space["agent_pos"].low).all() and np.isinf(env.observation_space["environment_state"].high).all()
+    env.close()
+
+
+def test_obs_type_rule_and_env_from_a_recording(tmp_path):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_policy_viper.tasks.closed_loop import make_env, obs_type_for
+    from lerobot_policy_viper.tasks.recording import Recording, write_recording_info
+
+    cam = {"observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 48, 64)),
+           "observation.state": PolicyFeature(FeatureType.STATE, (14,))}
+    poses = {"observation.environment_state": PolicyFeature(FeatureType.ENV, (7,)),
+             "observation.state": PolicyFeature(FeatureType.STATE, (14,))}
+    assert obs_type_for(cam) == "pixels_agent_pos" and obs_type_for(poses) == "state"
+    assert obs_type_for({**cam, **poses}) == "all"
+    write_recording_info(tmp_path, Recording("TransferCube-v0", "faithful", (48, 64), env_state=False))
+    env = make_env("TransferCube-v0", cam, Recording.read(tmp_path))
+    assert (env.obs_type, env.render_profile, env.image_size) == ("pixels_agent_pos", "faithful", (48, 64))
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"pixels", "agent_pos"} and obs["pixels"]["top"].shape == (48, 64, 3)
+    env.close()
+    with pytest.raises(FileNotFoundError, match="not recorded by viper-record"):
+        Recording.read(tmp_path / "nothing")
+
+
+@pytest.mark.slow
+def test_rendering_without_close_exits_quietly():
+    """Renderers are closed before interpreter teardown: no "Exception ignored in Renderer.__del__"."""
+    import subprocess
+    import sys
+
+    from helpers import SUBPROCESS_ENV
+
+    code = ("from lerobot_policy_viper.tasks.env import AlohaTaskEnv\n"
+            "env = AlohaTaskEnv('TransferCube-v0', observation_height=32, observation_width=48)\n"
+            "obs, _ = env.reset(seed=0)\nassert obs['pixels']['top'].shape == (32, 48, 3)\nprint('rendered')\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=SUBPROCESS_ENV, timeout=300)
+    assert proc.returncode == 0 and "rendered" in proc.stdout, proc.stderr[-2000:]
+    assert "Exception ignored" not in proc.stderr and "Renderer" not in proc.stderr, proc.stderr[-2000:]

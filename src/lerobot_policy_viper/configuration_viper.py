@@ -348,6 +348,17 @@ class ViperConfig(PreTrainedConfig):
         # environment state. The dense window is right for all keys, just slow for cameras.
         return self.state_observation_delta_indices
 
+    def delta_timestamps(self, ds_meta, rename_map: dict[str, str] | None = None) -> dict[str, list[float]]:
+        """The `delta_timestamps` of a `LeRobotDataset` for this policy (per-modality windows).
+
+        Use this in your own training code: `LeRobotDataset(..., delta_timestamps=cfg.delta_timestamps(meta))`.
+        It does not depend on whether `lerobot.datasets.factory.resolve_delta_timestamps` was
+        imported before or after the plugin (`compat_lerobot` patches that name at import).
+        """
+        from .compat_lerobot import resolve_delta_timestamps
+
+        return resolve_delta_timestamps(self, ds_meta, rename_map)
+
     @property
     def action_delta_indices(self) -> list[int]:
         return list(range(self.horizon))

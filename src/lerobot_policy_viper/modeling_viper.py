@@ -134,6 +134,7 @@ class ViperModel(nn.Module):
             self.spatial_pos = ACTSinusoidalPositionEmbedding2d(d // 2)
         else:
             self.n_cameras = 1
+            self.target_backbone = None
             self.extero_channels = config.env_state_feature.shape[0]
             self.env_proj = nn.Linear(self.extero_channels, d)
         self.frame_pos = nn.Parameter(torch.randn(self.n_cameras * self.n_frames, d) * 0.02)
@@ -263,14 +264,18 @@ def cost_terms(pred: dict[str, Tensor], ref: dict[str, Tensor], config: ViperCon
 def stage_costs(terms: dict[str, Tensor], config: ViperConfig) -> Tensor:
     """Stage cost l(n+k) = d_X + lambda * d_U for k = 0..N-1 (eq. 4), shape (B, N).
 
-    The image term enters only at the sparse steps (target step k maps to index k-1).
+    The image term enters only at the M sparse steps (target step k maps to index k-1), weighted
+    w2 * N / M so that sum_k l(n+k) = N * J_N exactly: the training loss averages each term over
+    its own steps (N for states and actions, M for the image term), and V_N must weigh the terms
+    as the loss the model was trained on does.
     """
     cost = config.action_loss_weight * terms["action"]
     if "state" in terms:
         cost = cost + config.state_loss_weight * terms["state"]
     if "extero" in terms:
+        n, m = cost.shape[1], terms["extero"].shape[1]
         cols = torch.tensor(config.image_target_steps, device=cost.device) - 1
-        cost = cost.index_add(1, cols, config.image_loss_weight * terms["extero"])
+        cost = cost.index_add(1, cols, config.image_loss_weight * (n / m) * terms["extero"])
     return cost
 
 

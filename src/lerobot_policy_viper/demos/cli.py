@@ -7,7 +7,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ..tasks.simulator import RENDER_PROFILES
+from ..tasks.constants import DEFAULT_RENDER_PROFILE, RENDER_PROFILES
 from ..tasks.tasks import TASKS
 from .recorder import RecordingConfig, record_dataset
 
@@ -33,7 +33,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--env-state", action=argparse.BooleanOptionalAction, default=None,
                    help="store observation.environment_state (object poses); default: only in state-only "
                         "recordings, since ACT/DP would use them as privileged input beside the camera")
-    p.add_argument("--render-profile", choices=RENDER_PROFILES, default="fast",
+    p.add_argument("--render-profile", choices=RENDER_PROFILES, default=DEFAULT_RENDER_PROFILE,
                    help="faithful: gym-aloha's look; fast: no shadows/multisampling (default)")
     p.add_argument("--storage", choices=("video", "image"), default="video", help="camera storage (default video)")
     p.add_argument("--seed", type=int, default=0, help="first seed; attempts use seed, seed+1, ...")

@@ -8,13 +8,12 @@ without `overwrite=True`.
 """
 
 import contextlib
-import json
 import multiprocessing as mp
 import shutil
 import time
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,14 +22,11 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 from tqdm import tqdm
 
+from ..tasks.constants import CONTROL_FPS, DEFAULT_RENDER_PROFILE, RENDER_PROFILES, TOP_CAMERA
 from ..tasks.env import AlohaTaskEnv
-from ..tasks.simulator import RENDER_PROFILES
+from ..tasks.recording import Recording, write_recording_info
 from ..tasks.tasks import get_task
 from .rollout import Episode, record_episode
-
-FPS = 50
-CAMERA = "top"
-RECORDING_INFO = "meta/viper_recording.json"  # how the dataset was made (render profile, sizes, seeds)
 
 
 @dataclass
@@ -50,7 +46,7 @@ class RecordingConfig:
     repo_id: str = "local/viper_aloha"
     image_size: tuple[int, int] | None = (480, 640)
     env_state: bool | None = None  # None: True without a camera, False with one
-    render_profile: str = "fast"
+    render_profile: str = DEFAULT_RENDER_PROFILE
     seed: int = 0
     workers: int = 1
     storage: str = "video"
@@ -110,7 +106,7 @@ def dataset_features(task_name: str, image_size: tuple[int, int] | None, storage
     if env_state:
         features[OBS_ENV_STATE] = {"dtype": "float32", "shape": (task.env_state_dim,), "names": None}
     if image_size is not None:
-        features[f"{OBS_IMAGES}.{CAMERA}"] = {"dtype": storage, "shape": (*image_size, 3),
+        features[f"{OBS_IMAGES}.{TOP_CAMERA}"] = {"dtype": storage, "shape": (*image_size, 3),
                                               "names": ["height", "width", "channels"]}
     return features
 
@@ -154,7 +150,7 @@ def _add_episode(ds: LeRobotDataset, ep: Episode, description: str) -> None:
         if OBS_ENV_STATE in ds.features:
             frame[OBS_ENV_STATE] = ep.env_states[t].astype(np.float32)
         if ep.images is not None:
-            frame[f"{OBS_IMAGES}.{CAMERA}"] = ep.images[t]
+            frame[f"{OBS_IMAGES}.{TOP_CAMERA}"] = ep.images[t]
         ds.add_frame(frame)
     ds.save_episode()
 
@@ -170,7 +166,7 @@ def record_dataset(cfg: RecordingConfig, progress: bool = True) -> RecordingSumm
     start = time.perf_counter()
     kept, attempts, frames, failed = 0, 0, 0, []
     try:
-        ds = LeRobotDataset.create(cfg.repo_id, fps=FPS, root=staging, robot_type="aloha",
+        ds = LeRobotDataset.create(cfg.repo_id, fps=CONTROL_FPS, root=staging, robot_type="aloha",
                                    features=dataset_features(cfg.task, cfg.image_size, cfg.storage, cfg.env_state),
                                    use_videos=cfg.storage == "video")
         bar = tqdm(total=cfg.episodes, desc=f"recording {cfg.task}", unit="episode", disable=not progress)
@@ -198,10 +194,11 @@ def record_dataset(cfg: RecordingConfig, progress: bool = True) -> RecordingSumm
             shutil.rmtree(leftover)
         summary = RecordingSummary(cfg.task, str(cfg.root), kept, attempts, frames,
                                    time.perf_counter() - start, failed)
-        info = {**asdict(cfg), "root": str(cfg.root), "image_size": cfg.image_size, "fps": FPS,
-                "camera": CAMERA, "attempts": attempts, "success_rate": summary.success_rate,
-                "failed_seeds": failed}
-        (staging / RECORDING_INFO).write_text(json.dumps(info, indent=2))
+        contract = Recording(task=cfg.task, render_profile=cfg.render_profile, image_size=cfg.image_size,
+                             env_state=cfg.env_state)
+        write_recording_info(staging, contract, seed=cfg.seed, episodes=cfg.episodes, storage=cfg.storage,
+                             workers=cfg.workers, attempts=attempts, success_rate=summary.success_rate,
+                             failed_seeds=failed)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -209,11 +206,3 @@ def record_dataset(cfg: RecordingConfig, progress: bool = True) -> RecordingSumm
         shutil.rmtree(cfg.root)
     staging.rename(cfg.root)
     return summary
-
-
-def recording_info(root: str | Path) -> dict:
-    """How the dataset at `root` was recorded (task, render profile, image size, seeds)."""
-    path = Path(root) / RECORDING_INFO
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: {root} was not recorded by viper-record.")
-    return json.loads(path.read_text())

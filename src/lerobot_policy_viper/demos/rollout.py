@@ -15,7 +15,8 @@ from ..tasks.env import AlohaTaskEnv
 from ..tasks.scenes import build_model
 from ..tasks.simulator import AlohaSimulator
 from ..tasks.tasks import MAX_REWARD, get_task
-from .scripted import EPISODE_STEPS, scripted_demo
+from ..tasks.constants import EPISODE_STEPS
+from .scripted import scripted_demo
 
 
 @dataclass

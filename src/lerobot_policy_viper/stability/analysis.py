@@ -15,25 +15,32 @@ term is included.
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import torch
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.envs.utils import preprocess_observation
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.processor import NormalizerProcessorStep
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from ..demos.recorder import recording_info
 from ..modeling_viper import ViperPolicy
+from ..tasks.closed_loop import make_env, run_episode
+from ..tasks.constants import EPISODE_STEPS
 from ..tasks.env import AlohaTaskEnv
-from ..tasks.scenes import N_ROBOT_QPOS
+from ..tasks.recording import Recording
+from ..tasks.simulator import ARM_QPOS
 from ..tasks.tasks import get_task
-from .lyapunov import alpha_estimates, decrease_holds, perturbation_summary, stage_cost_sequence
+from .lyapunov import (
+    PAIRINGS,
+    alpha_estimates,
+    decrease_holds,
+    first_stages,
+    perturbation_summary,
+    segments,
+    stage_cost_sequence,
+)
 from .reference import Demonstrations, build_reference
 
 KINDS = ("push", "joints", "gripper")
-ARMS = {"left": slice(0, 6), "right": slice(8, 14)}
 GRIPPER_ACTION = {"left": 6, "right": 13}
 
 
@@ -54,7 +61,7 @@ class Perturbation:
             raise ValueError(f"Unknown perturbation kind {self.kind!r}; valid: {KINDS}.")
         if self.step < 1:
             raise ValueError(f"Perturbation step must be >= 1, got {self.step}.")
-        if self.kind in ("joints", "gripper") and self.target not in ARMS:
+        if self.kind in ("joints", "gripper") and self.target not in ARM_QPOS:
             raise ValueError(f"{self.kind} perturbation needs target 'left' or 'right', got {self.target!r}.")
 
     @classmethod
@@ -69,18 +76,13 @@ class Perturbation:
             return cls(kind, int(step), target, duration=int(value))
         return cls(kind, int(step), target, offset=tuple(float(v) for v in value.split(",")))
 
-    def apply(self, env: AlohaTaskEnv) -> None:
-        data = env.sim.data
+    def apply(self, env: AlohaTaskEnv) -> bool:
+        """Change the simulation (push, joints); True if it did. `gripper` acts through `override`."""
         if self.kind == "push":
-            n_objects = env.task_spec.env_state_dim // 7
-            if not 0 <= int(self.target) < n_objects:
-                raise ValueError(f"push target must be an object index < {n_objects}, got {self.target!r}.")
-            start = N_ROBOT_QPOS + 7 * int(self.target)
-            data.qpos[start : start + 3] += np.resize(np.asarray(self.offset, dtype=float), 3)
-            data.qvel[:] = 0.0
+            env.sim.move_object(int(self.target), self.offset)
         elif self.kind == "joints":
-            data.qpos[ARMS[self.target]] += np.resize(np.asarray(self.offset, dtype=float), 6)
-        mujoco.mj_forward(env.sim.model, data)
+            env.sim.offset_arm(self.target, self.offset)
+        return self.kind != "gripper"
 
     def override(self, t: int, action: np.ndarray) -> np.ndarray:
         if self.kind == "gripper" and self.step <= t < self.step + self.duration:
@@ -125,83 +127,110 @@ def _norm(x: np.ndarray, key: str, stats) -> torch.Tensor:
 
 
 SEARCH = 10  # steps the reference clock may run ahead of the previous alignment per re-plan
+ALIGNMENTS = ("none", "phase")
 
 
 def align(ref_states: torch.Tensor, state: torch.Tensor, tau: int, lag: int) -> int:
-    """Reference time for the current state: the nearest reference state (normalised proprio,
-    L1) among tau..tau+SEARCH+lag, never going back. This is the "length adjustment" applied
-    on line: a closed loop that runs slower or faster than the demonstrations, or is set back by a
-    perturbation, is compared with the matching phase of the reference, not with the clock."""
+    """`--align phase`: the reference time for the current state is the nearest reference state
+    (normalised proprio, L1) among tau..tau+SEARCH+lag, never going back. A closed loop that runs
+    slower or faster than the demonstrations, or is set back by a perturbation, is then compared
+    with the matching phase of the reference, not with the clock. Note what this does: it fits
+    the reference to the rollout, so V_N comes out lower than against the clock (`--align none`,
+    the default, where the reference time is the episode step)."""
     end = min(len(ref_states), tau + SEARCH + max(lag, 0) + 1)
     d = (ref_states[tau:end] - state).abs().mean(-1)
     return tau + int(torch.argmin(d))
 
 
+def paired(plan: dict[str, torch.Tensor], measured_state: torch.Tensor, pairing: str) -> dict[str, torch.Tensor]:
+    """The predicted sequence in the stage cost's pairing (`lyapunov.PAIRINGS`): "nmpc" puts the
+    measured x(n) at k = 0 and the predictions x_hat(n+1..n+N-1) at k = 1..N-1; "shifted" keeps
+    the predictions x_hat(n+1..n+N) against u(0..N-1) as the training loss does."""
+    if pairing == "shifted" or "state" not in plan:
+        return dict(plan)
+    states = torch.cat([measured_state[:, None], plan["state"][:, :-1]], dim=1)
+    return {**plan, "state": states}
+
+
 def _rollout(policy, pre, post, env: AlohaTaskEnv, seed: int, perturbations: list[Perturbation], reference,
-             stats, max_steps: int) -> tuple[list[int], np.ndarray, bool]:
+             stats, max_steps: int, alignment: str = "none", pairing: str = "nmpc"
+             ) -> tuple[list[int], np.ndarray, bool]:
     """One closed-loop episode; returns (re-plan steps, stage costs (re-plans, N), success)."""
     cfg, n = policy.config, policy.config.horizon
-    obs, _ = env.reset(seed=seed)
-    costs, plan_steps, success, seen, tau = [], [], False, None, 0
+    costs, plan_steps = [], []
     ref_states = _norm(reference.states, OBS_STATE, stats)[0]
-    policy.reset()
-    for t in range(max_steps):
-        for p in perturbations:
-            if p.step == t:
-                p.apply(env)
-                obs = env.observation()
-        batch = pre(preprocess_observation(obs))
-        with torch.inference_mode():
-            action = policy.select_action(batch)
-        if policy.last_plan is not seen:  # this step re-planned
-            seen = policy.last_plan
-            tau = align(ref_states, batch[OBS_STATE][0], tau, t - tau)
-            plan = {k: v for k, v in seen.items() if k in ("action", "state", "extero")}
-            ref = {ACTION: _norm(reference.window("actions", tau, n), ACTION, stats),
-                   "state": _norm(reference.window("states", tau + 1, n), OBS_STATE, stats)}
-            if not cfg.uses_images and "extero" in plan:
-                steps = np.clip([tau + k for k in cfg.image_target_steps], 0, len(reference.env_states) - 1)
-                ref["extero"] = _norm(reference.env_states[steps], OBS_ENV_STATE, stats)
-            else:
-                plan.pop("extero", None)
-            costs.append(stage_cost_sequence(plan, ref, cfg)[0])
-            plan_steps.append(t)
-        action = post(action)[0].numpy()
+    seen, tau = None, 0
+
+    def perturb(t, env):
+        return any([p.apply(env) for p in perturbations if p.step == t])
+
+    def score_replan(t, batch, action):
+        nonlocal seen, tau
+        if policy.last_plan is seen:  # this step executed a queued action
+            return
+        seen = policy.last_plan
+        tau = align(ref_states, batch[OBS_STATE][0], tau, t - tau) if alignment == "phase" else t
+        plan = paired({k: v for k, v in seen.items() if k in ("action", "state", "extero")}, batch[OBS_STATE], pairing)
+        first_state = tau if pairing == "nmpc" else tau + 1  # x_ref(n+k) at k = 0, or x_ref(n+k+1)
+        ref = {ACTION: _norm(reference.window("actions", tau, n), ACTION, stats),
+               "state": _norm(reference.window("states", first_state, n), OBS_STATE, stats)}
+        if not cfg.uses_images and "extero" in plan:
+            steps = np.clip([tau + k for k in cfg.image_target_steps], 0, len(reference.env_states) - 1)
+            ref["extero"] = _norm(reference.env_states[steps], OBS_ENV_STATE, stats)
+        else:
+            plan.pop("extero", None)
+        costs.append(stage_cost_sequence(plan, ref, cfg)[0])
+        plan_steps.append(t)
+
+    def override(t, action):
         for p in perturbations:
             action = p.override(t, action)
-        obs, _, _, _, step_info = env.step(action)
-        if step_info["is_success"]:  # the episode ends there, as in lerobot-eval
-            success = True
-            break
-    return plan_steps, np.stack(costs), success
+        return action
+
+    episode = run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, on_action=score_replan,
+                          override=override)
+    return plan_steps, np.stack(costs), episode.success
 
 
 def analyse(checkpoint: str | Path, task: str, dataset: str | Path, perturbations: list[Perturbation],
-            seed: int = 100_000, alpha: float = 0.5, max_steps: int = 400, neighbours: int = 5,
-            window: int = 40, band: float = 0.5) -> StabilityReport:
+            seed: int = 100_000, alpha: float = 0.5, max_steps: int = EPISODE_STEPS, neighbours: int = 5,
+            window: int = 40, band: float = 0.5, alignment: str = "none", pairing: str = "nmpc",
+            mu: int | None = None) -> StabilityReport:
     """Run the checkpoint on `task` with `perturbations` and score every re-plan (see module doc).
 
     The same seed is also run without perturbations, for comparison (`V_N_nominal`). After each
     perturbation the bounded region is V_N <= (1 + band) * V_N before it (`lyapunov.perturbation_summary`).
+    `alignment` ("none": reference time = episode step; "phase": `align`), `pairing`
+    (`lyapunov.PAIRINGS`) and `mu` (actions executed per re-plan; default the checkpoint's) are
+    recorded in the report.
     """
+    if alignment not in ALIGNMENTS:
+        raise ValueError(f"Unknown alignment {alignment!r}; valid: {ALIGNMENTS}.")
+    if pairing not in PAIRINGS:
+        raise ValueError(f"Unknown pairing {pairing!r}; valid: {PAIRINGS}.")
     spec = get_task(task)
     for p in perturbations:
         if p.step >= max_steps:
             raise ValueError(f"Perturbation at step {p.step} is past the episode's end ({max_steps} steps).")
     policy, pre, post = load_viper(checkpoint)
-    cfg = policy.config
-    info = recording_info(dataset)
-    size = info["image_size"] or (480, 640)
-    env = AlohaTaskEnv(task, obs_type="pixels_agent_pos" if cfg.uses_images else "state",
-                       observation_height=size[0], observation_width=size[1], render_profile=info["render_profile"])
+    if mu is not None:
+        if not 1 <= mu <= policy.config.horizon:
+            raise ValueError(f"mu must be in 1..{policy.config.horizon} (the horizon), got {mu}.")
+        policy.config.n_action_steps = mu
+        policy.reset()
+    mu = policy.config.n_action_steps
+    env = make_env(task, policy.config.input_features, Recording.read(dataset))
     _, reset_info = env.reset(seed=seed)
     reference = build_reference(Demonstrations.load(dataset), reset_info["object_qpos"], k=neighbours)
     stats = _normaliser(pre)
-    nominal_steps, nominal_costs, nominal_success = _rollout(policy, pre, post, env, seed, [], reference, stats, max_steps)
-    plan_steps, costs, success = _rollout(policy, pre, post, env, seed, perturbations, reference, stats, max_steps)
+    options = dict(alignment=alignment, pairing=pairing)
+    nominal_steps, nominal_costs, nominal_success = _rollout(policy, pre, post, env, seed, [], reference, stats,
+                                                             max_steps, **options)
+    plan_steps, costs, success = _rollout(policy, pre, post, env, seed, perturbations, reference, stats, max_steps,
+                                          **options)
     env.close()
 
-    v, l0, v_nom = costs.sum(1), costs[:, 0], nominal_costs.sum(1)
+    v, l0, v_nom = costs.sum(1), first_stages(costs, mu), nominal_costs.sum(1)
     alphas = alpha_estimates(v, l0)
     holds = decrease_holds(v, l0, alpha)
     report = StabilityReport(str(checkpoint), spec.name, seed, alpha, [asdict(p) for p in perturbations])
@@ -212,12 +241,16 @@ def analyse(checkpoint: str | Path, task: str, dataset: str | Path, perturbation
                              "alpha": None if last or np.isnan(alphas[i]) else float(alphas[i]),
                              "eq10": None if last else bool(holds[i])})
     starts = [int(np.searchsorted(plan_steps, p.step)) for p in perturbations]
-    ends = sorted(starts)[1:] + [len(v)]
+    ends = segments(starts, len(v))
     finite = alphas[np.isfinite(alphas)]
     report.summary = {
         "success": success,
         "nominal_success": nominal_success,
         "replans": len(plan_steps),
+        "mu": mu,
+        "alignment": alignment,
+        "pairing": pairing,
+        "v_n": "N * J_N on the predicted sequence (lyapunov module doc)",
         "bounded_region_band": band,
         "fraction_eq10": float(holds.mean()) if holds.size else None,
         "alpha_min": float(finite.min()) if finite.size else None,

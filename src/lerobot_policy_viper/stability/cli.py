@@ -12,7 +12,9 @@ import json
 import sys
 from pathlib import Path
 
-from .analysis import Perturbation, analyse
+from ..tasks.constants import EPISODE_STEPS
+from .analysis import ALIGNMENTS, Perturbation, analyse
+from .lyapunov import PAIRINGS
 from .layers import layer_pca_figure
 from .plots import plot_stability
 
@@ -27,8 +29,15 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--perturb", action="append", default=[], help="kind:step:target:value (repeat)")
     r.add_argument("--seed", type=int, default=100_000)
     r.add_argument("--alpha", type=float, default=0.5, help="alpha of eq. 10, in (0, 1]")
-    r.add_argument("--steps", type=int, default=400)
+    r.add_argument("--steps", type=int, default=EPISODE_STEPS)
     r.add_argument("--neighbours", type=int, default=5, help="demonstrations blended into the reference")
+    r.add_argument("--align", choices=ALIGNMENTS, default="none",
+                   help="reference time: the episode step (none, default) or the nearest phase (fits the reference "
+                        "to the rollout, lowering V_N)")
+    r.add_argument("--pairing", choices=PAIRINGS, default="nmpc",
+                   help="stage k pairs u(k) with the measured x(n) at k=0 and predictions after (nmpc, default) or "
+                        "with the predicted x(n+k+1) (shifted, as the training loss)")
+    r.add_argument("--mu", type=int, default=None, help="actions executed per re-plan (default: the checkpoint's)")
     r.add_argument("--out", type=Path, default=Path("outputs/stability"))
     lay = sub.add_parser("layers", help="PCA of every layer's predicted proprio trajectory (Fig. 4)")
     lay.add_argument("--checkpoint", required=True)
@@ -48,10 +57,11 @@ def main(argv: list[str] | None = None) -> int:
         reports = []
         for ckpt in args.checkpoint:
             rep = analyse(ckpt, args.task, args.dataset, perturbations, seed=args.seed, alpha=args.alpha,
-                          max_steps=args.steps, neighbours=args.neighbours).to_dict()
+                          max_steps=args.steps, neighbours=args.neighbours, alignment=args.align,
+                          pairing=args.pairing, mu=args.mu).to_dict()
             reports.append(rep)
             s = rep["summary"]
-            print(f"{ckpt}: success={s['success']} eq.10 holds on {100 * (s['fraction_eq10'] or 0):.0f}% of "
+            print(f"{ckpt} (mu={s['mu']}, align={s['alignment']}, pairing={s['pairing']}): success={s['success']} eq.10 holds on {100 * (s['fraction_eq10'] or 0):.0f}% of "
                   f"re-plans, alpha min {s['alpha_min']}, median {s['alpha_percentiles'].get(50)}")
             for p in s["perturbations"]:
                 if p["at"] is None:

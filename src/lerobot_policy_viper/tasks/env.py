@@ -1,39 +1,92 @@
-"""`AlohaTaskEnv`: a gymnasium environment around one task and its simulator.
-
-Observations (`obs_type`):
-  - "pixels_agent_pos" (gym-aloha's layout): {"pixels": {camera: (h, w, 3) uint8}, "agent_pos": (14,)}
-  - "state": {"agent_pos": (14,), "environment_state": (7 * n_objects,)}; nothing is rendered
-  - "all": both, for recording datasets
-Actions: 14 absolute joint targets with normalised grippers, as gym-aloha.
-"""
+"""`AlohaTaskEnv`: a gymnasium environment around one task and its simulator."""
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from .constants import (
+    ACTION_DIM,
+    CONTROL_FPS,
+    DEFAULT_IMAGE_SIZE,
+    DEFAULT_RENDER_PROFILE,
+    RENDER_PROFILES,
+    TOP_CAMERA,
+)
 from .scenes import build_model
-from .simulator import RENDER_PROFILES, AlohaSimulator
+from .simulator import AlohaSimulator
 from .tasks import MAX_REWARD, Task, get_task
 
 OBS_TYPES = ("pixels_agent_pos", "state", "all")
-ACTION_DIM = 14
 
 
 class AlohaTaskEnv(gym.Env):
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+    """Two ViperX 300 arms on a table (gym-aloha's assets), one of four bimanual tasks.
+
+    ## Tasks
+
+    | id | objects (free bodies) | initial (x, y) ranges, z = 0.05 | reward stages 1, 2, 3, 4 (success) |
+    |---|---|---|---|
+    | `viper_aloha/TransferCube-v0` | red box | x [0, 0.2], y [0.4, 0.6] | right finger touches box; right lifts it off the table; left finger touches it; left holds it off the table |
+    | `viper_aloha/Insertion-v0` | red peg, blue socket | peg x [0.1, 0.2], socket x [-0.2, -0.1], y [0.4, 0.6] | both grasped; both off the table; peg touches socket in the air; peg touches the socket's pin |
+    | `viper_aloha/StackCube-v0` | red box, blue box | red x [0.1, 0.2], blue x [-0.2, -0.1], y [0.4, 0.6] | a box held; red off the table; red on blue; red rests on blue, released, blue on the table |
+    | `viper_aloha/CubeStorage-v0` | red box, blue open container | box x [0.1, 0.2], container x [-0.2, -0.1], y [0.4, 0.6] | box or container held; box off the table; box inside the container; box on the container floor, released |
+
+    ## Action space
+
+    `Box(14,)` float32 of absolute joint targets at 50 Hz: [left arm 6 joints (rad), left gripper
+    (0 closed .. 1 open), right arm 6, right gripper]; arm bounds are the position actuators'
+    control ranges. Each step runs 10 physics steps of 0.002 s.
+
+    ## Observation space
+
+    `obs_type="pixels_agent_pos"` (gym-aloha's layout): `{"pixels": {camera: (h, w, 3) uint8},
+    "agent_pos": (14,)}`; `"state"`: `{"agent_pos": (14,), "environment_state": (7 * objects,)}`
+    (object xyz + quaternion, nothing rendered); `"all"`: both. `agent_pos` has the action's
+    layout (gripper finger positions normalised to 0..1). Bounds are unbounded (-inf, inf).
+
+    ## Rewards
+
+    The staged reward 0..4 of the table above (the highest stage that holds after the step);
+    Stack Cube and Cube Storage add a final-state check to the last stage, where a contact alone
+    can be fooled. `info["is_success"]` is True at reward 4.
+
+    ## Starting state
+
+    The robot at gym-aloha's start pose, the objects upright at z = 0.05 with (x, y) uniform in
+    their ranges, drawn from the seeded `np_random` (`reset(seed=...)`); or given exactly with
+    `reset(options={"object_qpos": array})`.
+
+    ## Episode end
+
+    Terminated at success (reward 4); truncated by the registration's TimeLimit after
+    400 steps (`EPISODE_STEPS`). LeRobot's `lerobot-eval` also stops an episode at success.
+
+    ## Rendering
+
+    `render_profile="fast"` (default, as viper-record) draws without shadow map and
+    multisampling; `"faithful"` keeps gym-aloha's 4096 shadow map and 4x multisampling.
+    `render()` returns the first camera at the visualization size (for videos).
+
+    ## Version history
+
+    - v0: initial release (gym-aloha's Transfer Cube and Insertion scenes unchanged; Stack Cube
+      and Cube Storage built with MjSpec).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FPS}
 
     def __init__(
         self,
         task: str = "TransferCube-v0",
         obs_type: str = "pixels_agent_pos",
-        observation_height: int = 480,
-        observation_width: int = 640,
-        cameras: tuple[str, ...] = ("top",),
-        render_profile: str = "faithful",
+        observation_height: int = DEFAULT_IMAGE_SIZE[0],
+        observation_width: int = DEFAULT_IMAGE_SIZE[1],
+        cameras: tuple[str, ...] = (TOP_CAMERA,),
+        render_profile: str = DEFAULT_RENDER_PROFILE,
         render_mode: str = "rgb_array",
-        visualization_height: int = 480,
-        visualization_width: int = 640,
+        visualization_height: int = DEFAULT_IMAGE_SIZE[0],
+        visualization_width: int = DEFAULT_IMAGE_SIZE[1],
     ):
         super().__init__()
         if obs_type not in OBS_TYPES:
@@ -61,12 +114,12 @@ class AlohaTaskEnv(gym.Env):
         if unknown:
             raise ValueError(f"Unknown cameras {unknown}.")
 
-        obs = {"agent_pos": spaces.Box(-1000.0, 1000.0, (ACTION_DIM,), np.float64)}
+        obs = {"agent_pos": spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float64)}
         if obs_type in ("pixels_agent_pos", "all"):
             obs["pixels"] = spaces.Dict(
                 {c: spaces.Box(0, 255, (*self.image_size, 3), np.uint8) for c in self.cameras})
         if obs_type in ("state", "all"):
-            obs["environment_state"] = spaces.Box(-1000.0, 1000.0, (self.task_spec.env_state_dim,), np.float64)
+            obs["environment_state"] = spaces.Box(-np.inf, np.inf, (self.task_spec.env_state_dim,), np.float64)
         self.observation_space = spaces.Dict(obs)
         self.action_space = self._action_space(self.sim.model)
 

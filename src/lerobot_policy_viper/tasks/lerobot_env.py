@@ -6,8 +6,17 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
+from .constants import (
+    ACTION_DIM,
+    CONTROL_FPS,
+    DEFAULT_IMAGE_SIZE,
+    DEFAULT_RENDER_PROFILE,
+    DEFAULT_VIDEO_SIZE,
+    EPISODE_STEPS,
+    RENDER_PROFILES,
+)
 from .env import OBS_TYPES
-from .simulator import RENDER_PROFILES
+from .recording import Recording
 from .tasks import get_task
 
 
@@ -19,27 +28,36 @@ class ViperAlohaEnvConfig(EnvConfig):
     Args:
         task: one of TransferCube-v0, Insertion-v0, StackCube-v0, CubeStorage-v0.
         episode_length: steps per episode (400 as in the paper).
-        obs_type: "pixels_agent_pos" (top camera + joints), "state" (joints + object poses, no
-            rendering) or "all".
-        observation_height / observation_width: camera image size.
-        render_profile: "faithful" (gym-aloha's look) or "fast" (no shadows, no multisampling);
-            evaluate with the profile the training dataset was recorded with.
-        recording: a dataset folder made by viper-record; if set, the render profile and image
-            size are taken from it (`meta/viper_recording.json`), so evaluation renders exactly
-            as the demonstrations were rendered.
+        obs_type: "pixels_agent_pos" (top camera + joints, no object poses: what a camera policy
+            of any type sees), "state" (joints + object poses, no rendering) or "all".
+        observation_height / observation_width: camera image size (default: the recording's,
+            else 480x640).
+        render_profile: "faithful" (gym-aloha's look) or "fast" (no shadows, no multisampling;
+            default: the recording's, else "fast").
+        video_height / video_width: size of the frames `render()` gives lerobot-eval for its
+            videos (240x320 by default, a quarter of the camera's pixels at 480x640). lerobot-eval
+            keeps every rendered frame of a batch in memory and its CLI cannot turn videos off, so
+            this size, not the policy's, sets the evaluation's memory: 50 parallel episodes of 400
+            steps hold 50 x 400 frames (18 GB at 480x640, 4.6 GB at 240x320).
+        recording: a dataset folder made by viper-record; the render profile and image size
+            then come from it (`meta/viper_recording.json`), so evaluation renders exactly as the
+            demonstrations were rendered. A value given as well must agree with it (refused
+            otherwise, naming both).
     """
 
     task: str | None = "TransferCube-v0"
-    fps: int = 50
-    episode_length: int = 400
+    fps: int = CONTROL_FPS
+    episode_length: int = EPISODE_STEPS
     obs_type: str = "pixels_agent_pos"
-    observation_height: int = 480
-    observation_width: int = 640
-    render_profile: str = "fast"
+    observation_height: int | None = None
+    observation_width: int | None = None
+    render_profile: str | None = None
     render_mode: str = "rgb_array"
+    video_height: int = DEFAULT_VIDEO_SIZE[0]
+    video_width: int = DEFAULT_VIDEO_SIZE[1]
     recording: str | None = None
     features: dict[str, PolicyFeature] = field(
-        default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(14,))})
+        default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))})
     features_map: dict[str, str] = field(
         default_factory=lambda: {
             ACTION: ACTION,
@@ -50,23 +68,36 @@ class ViperAlohaEnvConfig(EnvConfig):
 
     def __post_init__(self):
         task = get_task(self.task)  # unknown names fail here, listing the valid ones
-        if self.recording is not None:
-            from ..demos.recorder import recording_info
-
-            info = recording_info(self.recording)
-            self.render_profile = info["render_profile"]
-            if info["image_size"] is not None:
-                self.observation_height, self.observation_width = info["image_size"]
+        self._resolve_rendering()
         if self.obs_type not in OBS_TYPES:
             raise ValueError(f"Unknown obs_type {self.obs_type!r}; valid: {OBS_TYPES}.")
         if self.render_profile not in RENDER_PROFILES:
             raise ValueError(f"Unknown render_profile {self.render_profile!r}; valid: {RENDER_PROFILES}.")
-        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(14,))
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(ACTION_DIM,))
         if self.obs_type in ("pixels_agent_pos", "all"):
             self.features["pixels/top"] = PolicyFeature(
                 type=FeatureType.VISUAL, shape=(self.observation_height, self.observation_width, 3))
         if self.obs_type in ("state", "all"):
             self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(task.env_state_dim,))
+
+    def _resolve_rendering(self) -> None:
+        """Render profile and image size: the recording's, a value given, or the defaults."""
+        given = {"render_profile": self.render_profile, "observation_height": self.observation_height,
+                 "observation_width": self.observation_width}
+        fallback = {"render_profile": DEFAULT_RENDER_PROFILE, "observation_height": DEFAULT_IMAGE_SIZE[0],
+                    "observation_width": DEFAULT_IMAGE_SIZE[1]}
+        recorded = {}
+        if self.recording is not None:
+            rec = Recording.read(self.recording)
+            recorded["render_profile"] = rec.render_profile
+            if rec.image_size is not None:
+                recorded["observation_height"], recorded["observation_width"] = rec.image_size
+        for name, value in given.items():
+            if value is not None and name in recorded and value != recorded[name]:
+                raise ValueError(
+                    f"--env.{name}={value!r} disagrees with the recording {self.recording} ({name}="
+                    f"{recorded[name]!r}); leave it unset to render as the demonstrations were rendered.")
+            setattr(self, name, value if value is not None else recorded.get(name, fallback[name]))
 
     @property
     def package_name(self) -> str:
@@ -84,5 +115,7 @@ class ViperAlohaEnvConfig(EnvConfig):
             "observation_height": self.observation_height,
             "observation_width": self.observation_width,
             "render_profile": self.render_profile,
+            "visualization_height": self.video_height,
+            "visualization_width": self.video_width,
             "max_episode_steps": self.episode_length,
         }

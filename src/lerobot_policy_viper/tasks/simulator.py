@@ -1,19 +1,23 @@
 """The simulator wrapper: one MuJoCo scene of two ViperX arms at 50 Hz, with joint control (the
 environment) or mocap control (the scripted demonstrations), contacts and rendering."""
 
+import atexit
+import functools
+import weakref
+
 import mujoco
 import numpy as np
 from gym_aloha.constants import (
-    DT,
     PUPPET_GRIPPER_POSITION_CLOSE,
     START_ARM_POSE,
     normalize_puppet_gripper_position,
     unnormalize_puppet_gripper_position,
 )
 
+from .constants import CONTROL_DT, DEFAULT_RENDER_PROFILE, RENDER_PROFILES
 from .scenes import N_ROBOT_QPOS
 
-RENDER_PROFILES = ("faithful", "fast")
+ARM_QPOS = {"left": slice(0, 6), "right": slice(8, 14)}  # arm joints in qpos (the fingers follow each arm)
 # gym-aloha's initial mocap poses of the end-effector scenes (left, right).
 MOCAP_START = (np.array([-0.31718881, 0.5, 0.29525084, 1, 0, 0, 0]),
                np.array([0.31718881, 0.49999888, 0.29525084, 1, 0, 0, 0]))
@@ -36,14 +40,19 @@ class AlohaSimulator:
     gripper]; end-effector scenes take [left xyz+quat, left gripper, right xyz+quat, right gripper].
     """
 
-    def __init__(self, model: mujoco.MjModel, render_profile: str = "faithful"):
+    def __init__(self, model: mujoco.MjModel, render_profile: str = DEFAULT_RENDER_PROFILE):
         apply_render_profile(model, render_profile)
         self.model = model
         self.data = mujoco.MjData(model)
         self.end_effector = model.nmocap == 2
-        self.n_substeps = round(DT / model.opt.timestep)
+        self.n_substeps = round(CONTROL_DT / model.opt.timestep)
         self._geom_names = [model.geom(i).name for i in range(model.ngeom)]
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        # Renderers are closed by close(), when the simulator is collected, or at interpreter exit by
+        # a hook registered after MuJoCo's own (atexit runs last-in first-out, so it runs before
+        # MuJoCo terminates the EGL display, and Renderer.__del__ never meets a torn-down module).
+        self._exit_hook = functools.partial(_close_renderers, self._renderers)
+        weakref.finalize(self, _release_renderers, self._renderers, self._exit_hook).atexit = False
 
     # ---- state
     def reset(self, object_qpos: np.ndarray) -> None:
@@ -97,6 +106,24 @@ class AlohaSimulator:
         """Poses of the free bodies (xyz + quaternion each), the environment state."""
         return self.data.qpos[N_ROBOT_QPOS:].copy()
 
+    # ---- perturbations (the simulator's own layout, then forward kinematics)
+    def move_object(self, index: int, offset: np.ndarray) -> None:
+        """Translate free body `index` by `offset` (x, y, z metres) and stop it; the robot is untouched."""
+        n_objects = (self.model.nq - N_ROBOT_QPOS) // 7
+        if not 0 <= index < n_objects:
+            raise ValueError(f"object index must be in 0..{n_objects - 1}, got {index!r}.")
+        qpos, qvel = N_ROBOT_QPOS + 7 * index, N_ROBOT_QPOS + 6 * index  # free joint: 7 qpos, 6 dofs
+        self.data.qpos[qpos : qpos + 3] += np.resize(np.asarray(offset, dtype=float), 3)
+        self.data.qvel[qvel : qvel + 6] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+
+    def offset_arm(self, arm: str, offset: np.ndarray) -> None:
+        """Add `offset` (6 radians, or one value for all) to the joints of arm "left" or "right"."""
+        if arm not in ARM_QPOS:
+            raise ValueError(f"arm must be one of {sorted(ARM_QPOS)}, got {arm!r}.")
+        self.data.qpos[ARM_QPOS[arm]] += np.resize(np.asarray(offset, dtype=float), 6)
+        mujoco.mj_forward(self.model, self.data)
+
     def mocap_pose(self, i: int) -> np.ndarray:
         return np.concatenate([self.data.mocap_pos[i], self.data.mocap_quat[i]])
 
@@ -115,7 +142,10 @@ class AlohaSimulator:
         if renderer is None:
             vis = self.model.vis.global_
             vis.offwidth, vis.offheight = max(vis.offwidth, width), max(vis.offheight, height)
-            renderer = self._renderers[(height, width)] = mujoco.Renderer(self.model, height, width)
+            renderer = mujoco.Renderer(self.model, height, width)
+            if not self._renderers:
+                atexit.register(self._exit_hook)
+            self._renderers[(height, width)] = renderer
         renderer.update_scene(self.data, camera=camera)
         return renderer.render()
 
@@ -124,6 +154,15 @@ class AlohaSimulator:
         return bool(self._renderers)
 
     def close(self) -> None:
-        for renderer in self._renderers.values():
-            renderer.close()
-        self._renderers.clear()
+        _release_renderers(self._renderers, self._exit_hook)
+
+
+def _release_renderers(renderers: dict, exit_hook) -> None:
+    atexit.unregister(exit_hook)
+    _close_renderers(renderers)
+
+
+def _close_renderers(renderers: dict) -> None:
+    for renderer in renderers.values():
+        renderer.close()
+    renderers.clear()

@@ -1,6 +1,10 @@
-"""A synthetic LeRobotDataset (no simulator): smooth joint trajectories, a top camera whose
-textured picture moves with time (so video and PNG codecs do real work), and an environment state. For smoke tests and benchmarks only; the
-task suite's recorder makes the real demonstrations."""
+"""Testing utilities (as `numpy.testing`): a synthetic LeRobotDataset made in seconds, without
+the simulator: smooth joint trajectories, a top camera whose textured picture moves with time
+(so video and PNG codecs do real work), and an environment state.
+
+It ships with the package so that this project's tests and benchmarks, and the tests of code
+built on the plugin, share one fixture; the real demonstrations come from `viper-record`.
+"""
 
 from pathlib import Path
 

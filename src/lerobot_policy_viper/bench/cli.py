@@ -1,0 +1,105 @@
+"""`viper-bench`: Viper against LeRobot's ACT and Diffusion Policy, same data, inputs, budget and seeds.
+
+    viper-bench run --grid state --out outputs/bench --dry-run      # the plan and its estimated time
+    viper-bench run --grid state --out outputs/bench                # run (resumes where it stopped)
+    viper-bench timing --out outputs/bench                          # ms per action, one process
+    viper-bench report --out outputs/bench --dest benchmarks/results/bench
+
+Grids: lr-search, state, camera, ablations, attribution, all (see `bench/grid.py`).
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .grid import POLICIES, grid
+from .runner import Training, best_lrs, data_dir, finished_cells, run_cell
+
+
+def plan(cells, done: set[str]) -> str:
+    lines, total = [], 0.0
+    for cell in cells:
+        state = "done" if cell.key in done else f"~{cell.estimated_min():.0f} min"
+        if cell.key not in done:
+            total += cell.estimated_min()
+        modes = ",".join(cell.eval_modes)
+        lines.append(f"  {cell.key:<60} budget {cell.budget:g} min, marks {cell.marks}, modes {modes}: {state}")
+    lines.append(f"{len(cells)} cells, {len(done & {c.key for c in cells})} done; estimated {total / 60:.1f} h left "
+                 "(training budgets + evaluations; recording adds ~1 min per state and ~5 min per camera dataset)")
+    return "\n".join(lines)
+
+
+def timing(out: Path, results: Path) -> Path:
+    """ms per action of every (policy, mode, track)'s final checkpoint, in this one process."""
+    from .grid import Cell
+    from .timing import ms_per_action
+
+    rows = [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
+    measured = {}
+    for r in rows:
+        if r["lr"] is not None or r["seed"] != 0:
+            continue
+        cell = Cell(r["task"], r["policy"], r["track"], r["seed"])
+        training = Training(out, cell)
+        ckpt = training.checkpoint(r["train_steps"])
+        for mode, overrides in POLICIES[r["policy"]].eval_modes.items():
+            key = f"{r['policy']}/{mode}/{r['track']}"
+            if key in measured:
+                continue
+            kw = dict(a.removeprefix("--policy.").split("=", 1) for a in overrides)
+            kw = {k: json.loads(v) for k, v in kw.items()}
+            measured[key] = {**ms_per_action(ckpt, r["task"], data_dir(out, r["task"], cell.track_spec), kw),
+                             "task": r["task"]}
+            print(key, measured[key], flush=True)
+    dest = out / "timing.json"
+    dest.write_text(json.dumps(measured, indent=1))
+    return dest
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="viper-bench", description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run a grid of cells (resumes)")
+    r.add_argument("--grid", default="state")
+    r.add_argument("--seeds", type=int, default=1, help="training seeds per cell")
+    r.add_argument("--only", default=None, help="run only cells whose key contains this text")
+    r.add_argument("--dry-run", action="store_true", help="print the plan and its estimated time")
+    r.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
+    t = sub.add_parser("timing", help="ms per action of the finished cells, measured in one process")
+    rep = sub.add_parser("report", help="tables and plots from the results file")
+    rep.add_argument("--dest", type=Path, default=Path("benchmarks/results/bench"))
+    for p in (r, t, rep):
+        p.add_argument("--out", type=Path, default=Path("outputs/bench"))
+    args = ap.parse_args(argv)
+    results = args.out / "results.jsonl"
+    try:
+        if args.command == "run":
+            cells = [c for c in grid(args.grid, args.seeds) if args.only is None or args.only in c.key]
+            done = finished_cells(results)
+            print(plan(cells, done))
+            if args.dry_run:
+                return 0
+            args.out.mkdir(parents=True, exist_ok=True)
+            for cell in cells:
+                if cell.key in done:
+                    continue
+                lrs = best_lrs(results)  # the lr search's choices, once it has run
+                base = cell.spec.trains_as or cell.policy.split("-")[0]
+                row = run_cell(args.out, cell, results, args.note, None if cell.lr is not None else lrs.get(base))
+                print(f"{cell.key}: " + ", ".join(f"{e['mode']}@{e['mark_min']:g}min {e['success_pct']:.0f}%"
+                                                  for e in row["evals"]), flush=True)
+        elif args.command == "timing":
+            print(f"wrote {timing(args.out, results)}")
+        else:
+            from .report import write_report
+
+            print(f"wrote {write_report(results, args.dest, args.out / 'timing.json')}")
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        print(f"viper-bench: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

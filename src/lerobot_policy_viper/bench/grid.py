@@ -1,0 +1,190 @@
+"""The benchmark grid: what a cell is (task x policy x input track x training seed), the CPU-sized
+policy configurations, the input tracks and their budgets, and the named grids.
+
+Every policy trains with the real `lerobot-train` on the same recorded data and is evaluated with
+the real `lerobot-eval` on the same held-out seeds; only the `--policy.*` flags differ. Learning
+rates are constant after warm-up, so the checkpoint at a mark is what that much training gives.
+"""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..tasks.tasks import TASKS
+
+CONFIGS = Path(__file__).resolve().parents[3] / "configs"
+EVAL_SEED = 100_000  # held-out seeds 100000+, the same for every policy
+EVAL_EPISODES = 50
+DEMOS = 50
+
+
+@dataclass(frozen=True)
+class Track:
+    """An input track: what every policy sees, and the training budget of one cell."""
+
+    name: str
+    image_size: tuple[int, int] | None  # None: joints + object poses; else top camera + joints
+    budget_min: float
+    marks_min: tuple[float, ...]  # checkpoints evaluated, minutes of training wall-clock
+    save_min: float  # checkpoint spacing (the mark's checkpoint is the nearest one)
+    eval_min: float  # estimated minutes per lerobot-eval of 50 episodes (for the plan)
+
+    @property
+    def obs_type(self) -> str:
+        return "state" if self.image_size is None else "pixels_agent_pos"
+
+
+TRACKS = {
+    "state": Track("state", None, budget_min=20, marks_min=(10, 20), save_min=2.5, eval_min=3),
+    "camera": Track("camera", (96, 128), budget_min=60, marks_min=(30, 60), save_min=5, eval_min=6),
+}
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A policy configuration of the benchmark.
+
+    Args:
+        name: the name in the tables ("viper", "act", "dp", or a Viper variant).
+        flags: lerobot-train flags per track (besides data, output, steps and checkpoints).
+        eval_modes: inference modes evaluated from one trained model: name -> lerobot-eval
+            `--policy.*` overrides (ACT: its chunking, mu = 1, temporal ensembling).
+        s_per_step: seconds per training step per track on this machine, for the checkpoint
+            spacing in steps (the recorded wall-clock of each checkpoint is what the curves use).
+        lr_flags: the learning-rate flags the lr search sets, formatted with the value.
+        trains_as: share the trained models of another spec (an inference-only variant).
+    """
+
+    name: str
+    flags: dict[str, tuple[str, ...]]
+    eval_modes: dict[str, tuple[str, ...]] = field(default_factory=lambda: {"default": ()})
+    s_per_step: dict[str, float] = field(default_factory=dict)
+    lr_flags: tuple[str, ...] = ("--policy.optimizer_lr={lr}",)
+    trains_as: str | None = None
+
+
+COMMON = ("--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=2",
+          "--log_freq=50")
+_VIPER = {"state": (f"--config_path={CONFIGS / 'viper_cpu_state.json'}", "--policy.scheduler=constant_with_warmup"),
+          "camera": (f"--config_path={CONFIGS / 'viper_cpu_pixels.json'}",)}
+_ACT = ("--policy.type=act", "--policy.pretrained_backbone_weights=null", "--policy.dim_model=256",
+        "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=4", "--policy.n_decoder_layers=1",
+        "--policy.chunk_size=50", "--policy.n_action_steps=50", "--policy.optimizer_lr=1e-4",
+        "--policy.optimizer_lr_backbone=1e-4", "--seed=1000")
+_DP = ("--policy.type=diffusion", "--policy.pretrained_backbone_weights=null", "--policy.down_dims=[128,256,512]",
+       "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10", "--policy.horizon=16",
+       "--policy.n_action_steps=8", "--policy.scheduler_name=constant_with_warmup", "--seed=1000")
+
+POLICIES: dict[str, PolicySpec] = {
+    "viper": PolicySpec("viper", _VIPER, s_per_step={"state": 0.9, "camera": 3.3}),
+    "act": PolicySpec(
+        "act", {"state": (*_ACT, "--batch_size=32"), "camera": (*_ACT, "--batch_size=32")},
+        eval_modes={"chunk": (), "mu1": ("--policy.n_action_steps=1",),
+                    "ensemble": ("--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=0.01")},
+        s_per_step={"state": 0.5, "camera": 1.4},
+        lr_flags=("--policy.optimizer_lr={lr}", "--policy.optimizer_lr_backbone={lr}")),
+    "dp": PolicySpec("dp", {"state": (*_DP, "--batch_size=32"),
+                            "camera": (*_DP, "--policy.crop_shape=[88,120]", "--policy.use_group_norm=true",
+                                       "--batch_size=32")},
+                     s_per_step={"state": 0.5, "camera": 1.5}),
+    # Viper's Table II ablations and the attribution study (each switch alone).
+    "viper-actions-only": PolicySpec("viper-actions-only", {k: (*v, "--policy.predict_states=false") for k, v in _VIPER.items()},
+                                     s_per_step={"state": 0.9}),
+    "viper-horizon1": PolicySpec("viper-horizon1", {k: (*v, "--policy.horizon=1", "--policy.image_target_steps=[1]",
+                                                        "--policy.image_history_frames=1")
+                                                    for k, v in _VIPER.items()}, s_per_step={"state": 0.5}),
+    "viper-no-soft-constraints": PolicySpec(
+        "viper-no-soft-constraints", {k: (*v, "--policy.use_static_encoding=false", "--policy.use_dynamic_encoding=false")
+                                      for k, v in _VIPER.items()}, s_per_step={"state": 0.9}),
+    "viper-one-extero-frame": PolicySpec(
+        "viper-one-extero-frame", {k: (*v, "--policy.image_history_frames=1", "--policy.image_target_steps=[50]")
+                                   for k, v in _VIPER.items()}, s_per_step={"state": 0.8}),
+    "viper-cosine": PolicySpec("viper-cosine", {k: (*v, "--policy.scheduler=cosine_annealing_with_warmup")
+                                                for k, v in _VIPER.items()}, s_per_step={"state": 0.9}),
+    "viper-chunked": PolicySpec("viper-chunked", _VIPER, eval_modes={"mu50": ("--policy.n_action_steps=50",)},
+                                s_per_step={"state": 0.9}, trains_as="viper"),
+}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One trained model: task x policy x input track x training seed (x learning rate)."""
+
+    task: str
+    policy: str
+    track: str
+    seed: int = 0
+    lr: float | None = None  # set by the learning-rate search; None: the policy's own
+    budget_min: float | None = None  # None: the track's
+
+    @property
+    def key(self) -> str:
+        lr = "" if self.lr is None else f"/lr{self.lr:g}"
+        budget = "" if self.budget_min is None else f"/{self.budget_min:g}min"
+        return f"{self.task}/{self.track}/{self.policy}/seed{self.seed}{lr}{budget}"
+
+    @property
+    def train_key(self) -> str:
+        """The folder of the trained model (shared by inference-only variants)."""
+        trains_as = self.spec.trains_as or self.policy
+        return self.key.replace(f"/{self.policy}/", f"/{trains_as}/")
+
+    @property
+    def budget(self) -> float:
+        return self.budget_min or self.track_spec.budget_min
+
+    @property
+    def marks(self) -> tuple[float, ...]:
+        return tuple(m for m in self.track_spec.marks_min if m <= self.budget) or (self.budget,)
+
+    @property
+    def spec(self) -> PolicySpec:
+        return POLICIES[self.policy]
+
+    @property
+    def track_spec(self) -> Track:
+        return TRACKS[self.track]
+
+    def train_flags(self, lr: float | None = None) -> list[str]:
+        """lerobot-train flags; `lr` (the lr search's choice) applies where the cell sets none."""
+        flags = [*self.spec.flags[self.track], *COMMON, f"--seed={1000 + self.seed}"]
+        if self.lr is not None or lr is not None:
+            flags += [f.format(lr=self.lr if self.lr is not None else lr) for f in self.spec.lr_flags]
+        return flags
+
+    @property
+    def eval_modes(self) -> dict[str, tuple[str, ...]]:
+        """The inference modes evaluated: all of the policy's, or its first in the lr search."""
+        modes = self.spec.eval_modes
+        return dict([next(iter(modes.items()))]) if self.lr is not None else modes
+
+    def estimated_min(self) -> float:
+        """Training budget (0 for an inference-only variant) plus its evaluations."""
+        evals = len(self.marks) * len(self.eval_modes) * self.track_spec.eval_min
+        return (0.0 if self.spec.trains_as else self.budget) + evals
+
+
+BASELINES = ("viper", "act", "dp")
+ABLATIONS = ("viper-actions-only", "viper-horizon1", "viper-no-soft-constraints")
+ATTRIBUTION = ("viper-actions-only", "viper-one-extero-frame", "viper-chunked", "viper-cosine")
+LR_VALUES = (3e-5, 1e-4, 3e-4)
+LR_SEARCH_MIN = 10  # short runs
+
+
+def grid(name: str, seeds: int = 1) -> list[Cell]:
+    """The named grid: "lr-search", "state", "camera", "ablations", "attribution", or "all"."""
+    tasks = list(TASKS)
+    grids = {
+        "lr-search": [Cell("TransferCube-v0", p, "state", 0, lr, LR_SEARCH_MIN) for p in BASELINES for lr in LR_VALUES],
+        "state": [Cell(t, p, "state", s) for t in tasks for p in BASELINES for s in range(seeds)],
+        "camera": [Cell(t, p, "camera", s) for t in ("TransferCube-v0", "Insertion-v0") for p in BASELINES
+                   for s in range(seeds)],
+        "ablations": [Cell(t, p, "state", s) for t in ("TransferCube-v0", "Insertion-v0") for p in ABLATIONS
+                      for s in range(seeds)],
+        "attribution": [Cell("TransferCube-v0", p, "state", s) for p in ATTRIBUTION for s in range(seeds)],
+    }
+    if name == "all":
+        cells = [c for g in ("lr-search", "state", "ablations", "attribution", "camera") for c in grids[g]]
+        return list(dict.fromkeys(cells))  # a cell shared by two studies runs once
+    if name not in grids:
+        raise ValueError(f"Unknown grid {name!r}; valid: {sorted(grids) + ['all']}.")
+    return grids[name]

@@ -1,0 +1,147 @@
+"""`viper-bench report`: tables and plots from the results file alone.
+
+Table I layout: one row per policy and inference mode, per task the success % at the track's
+budget with its Wilson 95% interval, then ms per action, parameters, train s/step and samples/s.
+Table II layout: Viper's ablations. Per task and track a success-versus-training-time PNG.
+"""
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+from ..tasks.tasks import TASKS
+from .grid import ABLATIONS, ATTRIBUTION, BASELINES
+from .stats import overlap
+
+
+def load(results: Path) -> list[dict]:
+    return [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
+
+
+def final_eval(row: dict, mode: str) -> dict | None:
+    """The evaluation at the largest mark (the cell's budget) in `mode`."""
+    evals = [e for e in row["evals"] if e["mode"] == mode]
+    return max(evals, key=lambda e: e["mark_min"]) if evals else None
+
+
+def _cell_text(e: dict | None) -> str:
+    if e is None:
+        return "-"
+    lo, hi = e["wilson95_pct"]
+    return f"{e['success_pct']:.0f}% [{lo:.0f}, {hi:.0f}]"
+
+
+def table(rows: list[dict], track: str, policies: tuple[str, ...], timing: dict) -> str:
+    """Markdown table in the paper's Table I layout for one track (seed 0, the policies' own lr)."""
+    chosen = [r for r in rows if r["track"] == track and r["policy"] in policies and r["lr"] is None]
+    tasks = [t for t in TASKS if any(r["task"] == t for r in chosen)]
+    if not tasks:
+        return ""
+    head = "| policy (mode) | " + " | ".join(tasks) + " | ms/action | params | train s/step | samples/s |"
+    lines = [head, "|" + "---|" * (len(tasks) + 5)]
+    for policy in policies:
+        modes = sorted({e["mode"] for r in chosen if r["policy"] == policy for e in r["evals"]})
+        for mode in modes:
+            cells = []
+            for task in tasks:
+                matches = [r for r in chosen if r["policy"] == policy and r["task"] == task]
+                cells.append(", ".join(_cell_text(final_eval(r, mode)) for r in matches) or "-")
+            same = [r for r in chosen if r["policy"] == policy]
+            t = timing.get(f"{policy}/{mode}/{track}", {})
+            lines.append(f"| {policy} ({mode}) | " + " | ".join(cells) +
+                         f" | {t.get('ms_per_action_mean', '-')} | {_params(t)} | "
+                         f"{_mean([r['s_per_step'] for r in same])} | {_mean([r['samples_per_s'] for r in same])} |")
+    return "\n".join(lines)
+
+
+def _params(t: dict) -> str:
+    return f"{t['params'] / 1e6:.2f}M" if "params" in t else "-"
+
+
+def _mean(values: list[float]) -> str:
+    return f"{sum(values) / len(values):.2f}" if values else "-"
+
+
+def comparisons(rows: list[dict], track: str) -> list[str]:
+    """Plain statements: Viper against every other policy and mode, per task, at the budget."""
+    out = []
+    for task in TASKS:
+        viper = [r for r in rows if r["task"] == task and r["track"] == track and r["policy"] == "viper" and r["lr"] is None]
+        if not viper:
+            continue
+        v = final_eval(viper[0], viper[0]["evals"][0]["mode"])
+        for r in rows:
+            if r["task"] != task or r["track"] != track or r["policy"] in ("viper",) or r["lr"] is not None:
+                continue
+            for mode in sorted({e["mode"] for e in r["evals"]}):
+                o = final_eval(r, mode)
+                if overlap(v["wilson95_pct"], o["wilson95_pct"]):
+                    verdict = "no measurable difference"
+                else:
+                    verdict = "Viper better" if v["success_pct"] > o["success_pct"] else "Viper worse"
+                out.append(f"- {task}, {track}: Viper {v['success_pct']:.0f}% vs {r['policy']} ({mode}) "
+                           f"{o['success_pct']:.0f}%: {verdict}.")
+    return out
+
+
+def curves(rows: list[dict], dest: Path) -> list[Path]:
+    """Per task and track: success versus training wall-clock, every policy and mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = defaultdict(list)
+    for r in rows:
+        if r["lr"] is None:
+            groups[(r["task"], r["track"])].append(r)
+    paths = []
+    for (task, track), group in sorted(groups.items()):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for r in group:
+            for mode in sorted({e["mode"] for e in r["evals"]}):
+                pts = sorted((e for e in r["evals"] if e["mode"] == mode), key=lambda e: e["train_min"])
+                x, y = [e["train_min"] for e in pts], [e["success_pct"] for e in pts]
+                err = [[e["success_pct"] - e["wilson95_pct"][0] for e in pts],
+                       [e["wilson95_pct"][1] - e["success_pct"] for e in pts]]
+                ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=f"{r['policy']} ({mode}) s{r['seed']}")
+        ax.set(xlabel="training wall-clock (min)", ylabel="success % (Wilson 95%)", ylim=(-2, 102),
+               title=f"{task}, {track} track")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        path = dest / f"curve_{task}_{track}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def write_report(results: Path, dest: Path, timing_file: Path | None = None) -> Path:
+    rows = load(results)
+    timing = json.loads(timing_file.read_text()) if timing_file and timing_file.is_file() else {}
+    dest.mkdir(parents=True, exist_ok=True)
+    parts = ["# viper-bench report", "", f"From `{results.name}` ({len(rows)} cells). Success at the track's budget "
+             "on 50 held-out seeds (100000+), Wilson 95% interval in brackets; a difference inside "
+             "overlapping intervals is reported as no measurable effect.", ""]
+    for track in ("state", "camera"):
+        t = table(rows, track, BASELINES, timing)
+        if t:
+            parts += [f"## Table I layout, {track} track", "", t, "", *comparisons(rows, track), ""]
+    for title, policies in (("Table II layout (ablations), state track", ("viper", *ABLATIONS)),
+                            ("Attribution (each ingredient switched alone), state track", ("viper", *ATTRIBUTION))):
+        t = table(rows, "state", policies, timing)
+        if t:
+            parts += [f"## {title}", "", t, ""]
+    lr_rows = [r for r in rows if r["lr"] is not None]
+    if lr_rows:
+        parts += ["## Learning-rate search", "", "| policy | lr | success | steps |", "|---|---|---|---|"]
+        for r in sorted(lr_rows, key=lambda r: (r["policy"], r["lr"])):
+            e = final_eval(r, r["evals"][0]["mode"])
+            parts.append(f"| {r['policy']} | {r['lr']:g} | {_cell_text(e)} | {r['train_steps']} |")
+        parts.append("")
+    pngs = curves(rows, dest)
+    parts += ["## Success versus training time", ""] + [f"![{p.stem}]({p.name})" for p in pngs]
+    out = dest / "report.md"
+    out.write_text("\n".join(parts) + "\n")
+    return out

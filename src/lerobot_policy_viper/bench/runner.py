@@ -1,0 +1,189 @@
+"""Running cells: record (or reuse) the demonstrations, train with `lerobot-train` for the cell's
+wall-clock budget with checkpoints at fixed spacing, evaluate the checkpoint nearest each mark
+with `lerobot-eval` in every inference mode, and append the finished cell to the results file.
+
+Everything resumes: an interrupted training continues with `lerobot-train --resume=true`, an
+evaluation whose `eval_info.json` exists is not run again, and a cell already in the results file
+(JSONL, one line per finished cell) is skipped.
+"""
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .grid import DEMOS, EVAL_EPISODES, EVAL_SEED, Cell
+from .stats import wilson
+
+BIN = Path(sys.executable).parent
+
+
+def env_vars() -> dict:
+    return {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "TOKENIZERS_PARALLELISM": "false"}
+
+
+def data_dir(out: Path, task: str, track) -> Path:
+    size = "state" if track.image_size is None else "cam{}x{}".format(*track.image_size)
+    return out / "data" / f"{task}_{size}"
+
+
+def record(out: Path, cell: Cell, log, demos: int = DEMOS) -> Path:
+    """The cell's demonstrations (recorded once per task and track, then reused)."""
+    root = data_dir(out, cell.task, cell.track_spec)
+    if (root / "meta" / "info.json").is_file():
+        return root
+    size = "none" if cell.track_spec.image_size is None else "{}x{}".format(*cell.track_spec.image_size)
+    _run([BIN / "viper-record", "--task", cell.task, "--episodes", str(demos), "--root", root, "--image-size", size,
+          "--seed", "0"], log)
+    return root
+
+
+def _run(cmd, log) -> None:
+    proc = subprocess.run([str(c) for c in cmd], stdout=log, stderr=subprocess.STDOUT, env=env_vars())
+    if proc.returncode:
+        raise RuntimeError(f"{Path(str(cmd[0])).name} failed with exit code {proc.returncode}; see {log.name}")
+
+
+class Training:
+    """One cell's lerobot-train run, with the wall-clock time at which each checkpoint appeared."""
+
+    def __init__(self, out: Path, cell: Cell):
+        self.cell = cell
+        self.dir = out / "runs" / cell.train_key
+        self.times_file = self.dir / "checkpoint_times.json"
+        spec, track = cell.spec, cell.track_spec
+        self.save_every = max(1, round(track.save_min * 60 / spec.s_per_step[cell.track]))
+        self.total_steps = self.save_every * math.ceil(cell.budget / track.save_min)
+
+    @property
+    def times(self) -> dict[str, float]:
+        return json.loads(self.times_file.read_text()) if self.times_file.is_file() else {}
+
+    def done(self) -> bool:
+        times = self.times
+        return bool(times) and (max(map(int, times)) >= self.total_steps or max(times.values()) >= self.cell.budget * 60)
+
+    def checkpoint(self, step: int) -> Path:
+        return self.dir / "train" / "checkpoints" / f"{step:06d}" / "pretrained_model"
+
+    def run(self, data: Path, log, lr: float | None = None) -> None:
+        if self.done():
+            return
+        self.dir.mkdir(parents=True, exist_ok=True)
+        last = self.dir / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+        times = self.times
+        if last.is_file():
+            cmd = [BIN / "lerobot-train", f"--config_path={last}", "--resume=true"]
+        else:
+            shutil.rmtree(self.dir / "train", ignore_errors=True)
+            times = {}
+            cmd = [BIN / "lerobot-train", *self.cell.train_flags(lr), f"--dataset.root={data}",
+                   "--dataset.repo_id=local/viper_aloha", f"--output_dir={self.dir / 'train'}",
+                   f"--steps={self.total_steps}", f"--save_freq={self.save_every}"]
+        (self.dir / "command.txt").open("a").write(" ".join(map(str, cmd)) + "\n")
+        offset, start = max(times.values(), default=0.0), time.perf_counter()
+        proc = subprocess.Popen([str(c) for c in cmd], stdout=log, stderr=subprocess.STDOUT, env=env_vars())
+        while proc.poll() is None:
+            time.sleep(5)
+            self._note(times, offset, start)
+            if self.done():  # the budget's last checkpoint is written
+                proc.terminate()
+                proc.wait()
+                return
+        self._note(times, offset, start)
+        if proc.returncode:
+            raise RuntimeError(f"lerobot-train failed with exit code {proc.returncode}; see {log.name}")
+
+    def _note(self, times: dict, offset: float, start: float) -> None:
+        ckpts = self.dir / "train" / "checkpoints"
+        if not ckpts.is_dir():
+            return
+        for d in ckpts.iterdir():
+            if d.name.isdigit() and str(int(d.name)) not in times and (d / "training_state").is_dir():
+                times[str(int(d.name))] = round(offset + time.perf_counter() - start, 1)
+                self.times_file.write_text(json.dumps(times, indent=1))
+
+    def nearest(self, mark_min: float) -> int:
+        times = self.times
+        return min(map(int, times), key=lambda s: abs(times[str(s)] / 60 - mark_min))
+
+
+def evaluate(out: Path, cell: Cell, training: Training, data: Path, log, episodes: int = EVAL_EPISODES,
+             batch_size: int = 10) -> list[dict]:
+    """lerobot-eval of the checkpoint nearest each mark, in each inference mode of the policy."""
+    rows = []
+    for mark in cell.marks:
+        step = training.nearest(mark)
+        for mode, overrides in cell.eval_modes.items():
+            dest = out / "runs" / cell.key / "eval" / f"{step:06d}_{mode}"
+            info_file = dest / "eval_info.json"
+            start = time.perf_counter()
+            if not info_file.is_file():
+                shutil.rmtree(dest, ignore_errors=True)
+                _run([BIN / "lerobot-eval", f"--policy.path={training.checkpoint(step)}", "--policy.device=cpu",
+                      *overrides, "--env.type=viper_aloha", f"--env.task={cell.task}",
+                      f"--env.obs_type={cell.track_spec.obs_type}", f"--env.recording={data}",
+                      f"--eval.n_episodes={episodes}", f"--eval.batch_size={batch_size}",
+                      "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={dest}"], log)
+            agg = json.loads(info_file.read_text())["overall"]
+            n = agg["n_episodes"]
+            k = round(agg["pc_success"] * n / 100)
+            rows.append({"mode": mode, "mark_min": mark, "step": step,
+                         "train_min": round(training.times[str(step)] / 60, 2), "successes": k, "episodes": n,
+                         "success_pct": round(100 * k / n, 1), "wilson95_pct": wilson(k, n),
+                         "avg_max_reward": agg.get("avg_max_reward"), "eval_wall_s": round(time.perf_counter() - start)})
+    return rows
+
+
+def finished_cells(results: Path) -> set[str]:
+    if not results.is_file():
+        return set()
+    return {json.loads(line)["cell"] for line in results.read_text().splitlines() if line.strip()}
+
+
+def best_lrs(results: Path) -> dict[str, float]:
+    """Per policy, the lr-search value with the highest success at its budget (ties: the higher
+    mean max reward); every policy gets the same search, on the same task and budget."""
+    if not results.is_file():
+        return {}
+    best = {}
+    for row in map(json.loads, filter(str.strip, results.read_text().splitlines())):
+        if row["lr"] is None:
+            continue
+        e = max(row["evals"], key=lambda e: e["mark_min"])
+        score = (e["success_pct"], e["avg_max_reward"] or 0.0)
+        if row["policy"] not in best or score > best[row["policy"]][0]:
+            best[row["policy"]] = (score, row["lr"])
+    return {policy: lr for policy, (_, lr) in best.items()}
+
+
+def run_cell(out: Path, cell: Cell, results: Path, note: str, lr: float | None = None, demos: int = DEMOS,
+             episodes: int = EVAL_EPISODES, eval_batch: int = 10) -> dict:
+    """Record, train (at `lr`, the lr search's choice, if given), evaluate one cell and append it
+    to `results`; returns its line."""
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    with open(out / "logs" / (cell.key.replace("/", "__") + ".log"), "ab") as log:
+        data = record(out, cell, log, demos)
+        training = Training(out, cell)
+        training.run(data, log, lr)
+        evals = evaluate(out, cell, training, data, log, episodes, eval_batch)
+    times = training.times
+    last = max(map(int, times))
+    config = json.loads((training.checkpoint(last) / "config.json").read_text())
+    row = {"cell": cell.key, "task": cell.task, "policy": cell.policy, "track": cell.track, "seed": cell.seed,
+           "lr": cell.lr, "lr_from_search": lr, "budget_min": cell.budget, "train_steps": last, "train_s": times[str(last)],
+           "s_per_step": round(times[str(last)] / last, 3),
+           "samples_per_s": round(last * config_batch(training) / times[str(last)], 2),
+           "policy_type": config.get("type"), "evals": evals, "eval_seed": EVAL_SEED, "note": note}
+    with open(results, "a") as f:
+        f.write(json.dumps(row) + "\n")
+    return row
+
+
+def config_batch(training: Training) -> int:
+    cfg = json.loads((training.dir / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json").read_text())
+    return int(cfg["batch_size"])

@@ -1,0 +1,103 @@
+"""viper-bench: the grid and its plan, statistics, resume bookkeeping, the report, and one real
+cell end to end (viper-record -> lerobot-train -> lerobot-eval) at toy scale."""
+
+import json
+
+import pytest
+from helpers import SMALL
+
+from lerobot_policy_viper.bench import grid as grid_mod
+from lerobot_policy_viper.bench.cli import main
+from lerobot_policy_viper.bench.grid import POLICIES, Cell, PolicySpec, Track, grid
+from lerobot_policy_viper.bench.report import write_report
+from lerobot_policy_viper.bench.runner import Training, best_lrs, evaluate, finished_cells, run_cell
+from lerobot_policy_viper.bench.stats import overlap, wilson
+
+
+def test_wilson_interval_matches_known_values():
+    assert wilson(44, 50) == (76.2, 94.4)  # 88%: the demo's result
+    assert wilson(0, 50) == (0.0, 7.1) and wilson(50, 50) == (92.9, 100.0)
+    assert overlap((10, 30), (25, 50)) and not overlap((10, 20), (25, 50))
+    with pytest.raises(ValueError, match="n=0"):
+        wilson(0, 0)
+
+
+def test_grids_cover_the_issue_and_share_cells_once():
+    state = grid("state")
+    assert {(c.task, c.policy) for c in state} == {(t, p) for t in grid_mod.TASKS for p in ("viper", "act", "dp")}
+    assert all(c.budget == 20 and c.marks == (10, 20) for c in state)
+    camera = grid("camera")
+    assert {c.task for c in camera} == {"TransferCube-v0", "Insertion-v0"} and all(c.marks == (30, 60) for c in camera)
+    lr = grid("lr-search")
+    assert {c.lr for c in lr} == set(grid_mod.LR_VALUES) and all(c.budget == 10 and len(c.eval_modes) == 1 for c in lr)
+    assert set(POLICIES["act"].eval_modes) == {"chunk", "mu1", "ensemble"}
+    everything = grid("all")
+    assert len(everything) == len({c.key for c in everything})
+    assert len(grid("state", seeds=3)) == 3 * len(state)
+    chunked = Cell("TransferCube-v0", "viper-chunked", "state")
+    assert chunked.train_key == Cell("TransferCube-v0", "viper", "state").key and chunked.estimated_min() < 10
+    with pytest.raises(ValueError, match="Unknown grid 'nope'"):
+        grid("nope")
+
+
+def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path, capsys):
+    assert main(["run", "--grid", "all", "--dry-run", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert f"{len(grid('all'))} cells, 0 done; estimated" in out and "TransferCube-v0/camera/act/seed0" in out
+    assert not (tmp_path / "results.jsonl").exists()
+
+
+def _row(task, policy, pct, track="state", lr=None, mode="default", seed=0):
+    k = round(pct / 2)
+    evals = [{"mode": mode, "mark_min": m, "step": 100 * m, "train_min": m, "successes": k // (1 + (m == 10)),
+              "episodes": 50, "success_pct": 2.0 * (k // (1 + (m == 10))), "wilson95_pct": wilson(k // (1 + (m == 10)), 50),
+              "avg_max_reward": 2.0, "eval_wall_s": 1} for m in (10, 20)]
+    return {"cell": Cell(task, policy, track, seed, lr, 10 if lr else None).key, "task": task, "policy": policy,
+            "track": track, "seed": seed, "lr": lr, "lr_from_search": None, "budget_min": 20, "train_steps": 2000,
+            "train_s": 1200, "s_per_step": 0.6, "samples_per_s": 53.3, "policy_type": policy, "evals": evals,
+            "eval_seed": 100000, "note": "test"}
+
+
+def test_report_from_the_results_file_alone(tmp_path):
+    rows = [_row("TransferCube-v0", "viper", 88), _row("TransferCube-v0", "act", 20, mode="chunk"),
+            _row("TransferCube-v0", "act", 84, mode="ensemble"), _row("TransferCube-v0", "dp", 10),
+            _row("TransferCube-v0", "viper-actions-only", 70),
+            _row("TransferCube-v0", "viper", 40, lr=3e-4), _row("TransferCube-v0", "viper", 60, lr=1e-4)]
+    results = tmp_path / "results.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert finished_cells(results) == {r["cell"] for r in rows}
+    assert best_lrs(results) == {"viper": 1e-4}
+    report = write_report(results, tmp_path / "out").read_text()
+    assert "| viper (default) | 88% [76, 94]" in report
+    assert "Viper 88% vs act (chunk) 20%: Viper better" in report
+    assert "Viper 88% vs act (ensemble) 84%: no measurable difference" in report
+    assert "Table II layout" in report and "viper-actions-only (default) | 70%" in report
+    assert "| viper | 0.0003 | 40%" in report
+    png = (tmp_path / "out" / "curve_TransferCube-v0_state.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch):
+    small = tuple(f"--policy.{k}={v}" for k, v in {**SMALL, "image_target_steps": "[4,8]"}.items())
+    spec = PolicySpec("tiny", {"tiny": ("--policy.type=viper", *small, "--batch_size=4", "--num_workers=0")},
+                      eval_modes={"mu1": (), "mu4": ("--policy.n_action_steps=4",)}, s_per_step={"tiny": 0.5})
+    monkeypatch.setitem(POLICIES, "tiny", spec)
+    monkeypatch.setitem(grid_mod.TRACKS, "tiny", Track("tiny", None, budget_min=0.3, marks_min=(0.15, 0.3),
+                                                       save_min=0.1, eval_min=0.5))
+    cell = Cell("TransferCube-v0", "tiny", "tiny")
+    results = tmp_path / "results.jsonl"
+    row = run_cell(tmp_path, cell, results, "test", demos=2, episodes=2, eval_batch=2)
+    assert [(e["mode"], e["mark_min"]) for e in row["evals"]] == [("mu1", 0.15), ("mu4", 0.15), ("mu1", 0.3), ("mu4", 0.3)]
+    assert all(e["episodes"] == 2 and 0 <= e["success_pct"] <= 100 for e in row["evals"])
+    assert row["train_s"] >= 0.3 * 60 * 0.5 and row["s_per_step"] > 0 and row["policy_type"] == "viper"
+    assert finished_cells(results) == {cell.key}
+    # Resuming: the finished training is not run again, nor are the evaluations already on disk.
+    commands = (tmp_path / "runs" / cell.key / "command.txt").read_text()
+    training = Training(tmp_path, cell)
+    assert training.done() and len(training.times) >= 2
+    training.run(tmp_path / "data" / "TransferCube-v0_state", log=None)
+    assert (tmp_path / "runs" / cell.key / "command.txt").read_text() == commands
+    again = evaluate(tmp_path, cell, training, tmp_path / "data" / "TransferCube-v0_state", log=None, episodes=2)
+    assert [e["success_pct"] for e in again] == [e["success_pct"] for e in row["evals"]]
+    assert all(e["eval_wall_s"] == 0 for e in again)

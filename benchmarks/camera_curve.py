@@ -30,6 +30,8 @@ import sys
 import time
 from pathlib import Path
 
+from lerobot_policy_viper.bench.stats import wilson
+
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
 TASK = "TransferCube-v0"
@@ -124,16 +126,6 @@ def _note_checkpoints(run: Path, times: dict, offset: float, start: float, times
         if d.name.isdigit() and str(int(d.name)) not in times and (d / "training_state").is_dir():
             times[str(int(d.name))] = round(offset + time.perf_counter() - start, 1)
             times_file.write_text(json.dumps(times, indent=1))
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson 95% interval of a success rate k/n, in %."""
-    if n == 0:
-        return (0.0, 100.0)
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (round(100 * max(0.0, centre - half), 1), round(100 * min(1.0, centre + half), 1))
 
 
 def evaluate(args) -> None:

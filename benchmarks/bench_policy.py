@@ -101,9 +101,9 @@ def time_inference_without_cache(policy, image, steps):
     times = []
     for i in range(steps + 1):
         states = torch.randn(1, cfg.proprio_history, 14, generator=g)
-        frames = torch.rand(1, 1, cfg.image_history_frames, 3, *image, generator=g)
+        frames = torch.rand(1, cfg.image_history_frames, 3, *image, generator=g)
         start = time.perf_counter()
-        policy.model(states, policy.model.encode_images(frames))
+        policy.model(states, policy.model.camera_features([frames]))
         if i:
             times.append(time.perf_counter() - start)
     return 1000 * statistics.median(times)

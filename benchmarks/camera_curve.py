@@ -76,13 +76,24 @@ def save_every(args, policy: str) -> int:
     return max(1, round(args.save_minutes * 60 / (args.s_per_step or POLICIES[policy]["s_per_step"])))
 
 
+def total_steps(args, policy: str) -> int:
+    return save_every(args, policy) * math.ceil(args.budget_minutes / args.save_minutes)
+
+
+def train_command(args, policy: str) -> list[str]:
+    """The fresh (not resumed) `lerobot-train` command line of `policy`'s run."""
+    every, total = save_every(args, policy), total_steps(args, policy)
+    return [str(BIN / "lerobot-train"), *POLICIES[policy]["flags"], f"--dataset.root={data_dir(args.out)}",
+            "--dataset.repo_id=local/viper_aloha", f"--output_dir={args.out / 'train' / policy}", f"--steps={total}",
+            f"--save_freq={every}", "--policy.device=cpu"]
+
+
 def train(args) -> None:
     """lerobot-train for `--budget-minutes`, checkpoint every `--save-minutes`; resumes."""
     run = args.out / "train" / args.policy
     times_file = run.parent / f"{args.policy}_checkpoint_times.json"
     times = json.loads(times_file.read_text()) if times_file.is_file() else {}
-    every = save_every(args, args.policy)
-    total = every * math.ceil(args.budget_minutes / args.save_minutes)
+    total = total_steps(args, args.policy)
     last = run / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     if last.is_file():
         if _budget_spent(args, times, total):
@@ -93,9 +104,7 @@ def train(args) -> None:
     else:
         shutil.rmtree(run, ignore_errors=True)
         times = {}
-        cmd = [str(BIN / "lerobot-train"), *POLICIES[args.policy]["flags"], f"--dataset.root={data_dir(args.out)}",
-               "--dataset.repo_id=local/viper_aloha", f"--output_dir={run}", f"--steps={total}",
-               f"--save_freq={every}", "--policy.device=cpu"]
+        cmd = train_command(args, args.policy)
     offset = max(times.values(), default=0.0)
     run.parent.mkdir(parents=True, exist_ok=True)
     (run.parent / f"{args.policy}_command.txt").write_text(" ".join(cmd) + "\n")
@@ -177,8 +186,7 @@ def report(args) -> None:
         pts = sorted((r for r in rows if r["policy"] == policy), key=lambda r: r["train_min"])
         if not pts:
             continue
-        cmd_file = args.out / "train" / f"{policy}_command.txt"
-        command = cmd_file.read_text().strip().replace(f"{ROOT}/", "") if cmd_file.is_file() else None
+        command = " ".join(train_command(args, policy)).replace(f"{ROOT}/", "")
         summary["policies"][policy] = {"command": command, "points": pts}
         x = [r["train_min"] for r in pts]
         y = [r["success_pct"] for r in pts]

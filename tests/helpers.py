@@ -50,18 +50,19 @@ def make_tiny_dataset(root, n_episodes=3, with_images=True):
                                   image_size=(H_IMG, W_IMG) if with_images else None)
 
 
-def features(state_dim=14, image=(3, H_IMG, W_IMG), env_dim=None):
+def features(state_dim=14, image=(3, H_IMG, W_IMG), env_dim=None, cameras: dict | None = None):
+    """Policy features; `cameras` ({key: (3, h, w)}) replaces the single top camera `image`."""
     inputs = {OBS_STATE: PolicyFeature(FeatureType.STATE, (state_dim,))}
-    if image:
-        inputs[IMG] = PolicyFeature(FeatureType.VISUAL, image)
+    for key, shape in (cameras or ({IMG: image} if image else {})).items():
+        inputs[key] = PolicyFeature(FeatureType.VISUAL, shape)
     if env_dim:
         inputs[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (env_dim,))
     return inputs, {ACTION: PolicyFeature(FeatureType.ACTION, (state_dim,))}
 
 
-def small_config(state_dim=14, image=(3, H_IMG, W_IMG), env_dim=None, **overrides) -> ViperConfig:
+def small_config(state_dim=14, image=(3, H_IMG, W_IMG), env_dim=None, cameras=None, **overrides) -> ViperConfig:
     """`SMALL` as a ViperConfig with the given features."""
-    inputs, outputs = features(state_dim, image, env_dim)
+    inputs, outputs = features(state_dim, image, env_dim, cameras)
     return ViperConfig(input_features=inputs, output_features=outputs, **{**SMALL, "device": "cpu", **overrides})
 
 

@@ -117,7 +117,7 @@ def test_image_targets_are_detached_and_in_token_order():
     f = cfg.image_history_frames
     raw = policy.model.encode_images(batch[IMG][:, f])  # (B, C, h', w')
     expect = torch.nn.functional.layer_norm(raw.flatten(-2).transpose(-1, -2), raw.shape[1:2])
-    torch.testing.assert_close(ref["extero"][:, 0, 0], expect)
+    torch.testing.assert_close(ref["extero"][:, 0], expect)  # (B, P, C) of the first target step
 
 
 # ------------------------------------------------------------------------------ inference
@@ -162,7 +162,7 @@ def test_cached_features_equal_recomputation_from_scratch():
     states = torch.stack([clamp(t - j)[OBS_STATE] for j in reversed(range(cfg.proprio_history))], 1)
     frames = torch.stack([clamp(t + o)[IMG] for o in cfg.image_history_offsets], 1)  # (B, F, 3, h, w)
     with torch.no_grad():
-        scratch = policy.model(states, policy.model.encode_images(frames).unsqueeze(1))["action"]
+        scratch = policy.model(states, policy.model.camera_features([frames]))["action"]
     torch.testing.assert_close(cached, scratch)
 
 
@@ -425,3 +425,71 @@ def test_nan_in_state_names_the_key():
 def test_invalid_config_values_are_named(overrides, message):
     with pytest.raises(ValueError, match=message):
         ViperPolicy(small_config(**overrides))
+
+
+# ------------------------------------------------------------------------------ cameras of different sizes
+WRIST = "observation.images.wrist"
+
+
+def test_cameras_of_different_sizes_get_their_own_token_grids():
+    """A 96x128 front camera and a 72x96 wrist camera (refused before: "All cameras must have the
+    same shape"): 3x4 + 3x3 layer4 positions per frame, trained and run like one camera."""
+    cams = {IMG: (3, 96, 128), WRIST: (3, 72, 96)}
+    policy = make_policy(cameras=cams)
+    cfg = policy.config
+    assert policy.model.camera_grids == [(3, 4), (3, 3)]
+    batch = random_training_batch(cfg)
+    loss, info = policy.forward(batch)
+    loss.backward()
+    hist, extero, ref, valid = policy.training_inputs(batch)
+    assert extero.shape == (2, cfg.image_history_frames, 12 + 9, policy.model.extero_channels)
+    assert ref["extero"].shape == (2, len(cfg.image_target_steps), 21, policy.model.extero_channels)
+    # Each camera's tokens come from its own frames: changing the wrist image leaves the front
+    # camera's features untouched and changes the wrist camera's.
+    changed = dict(batch, **{WRIST: batch[WRIST] + 1.0})
+    policy.eval()
+    with torch.no_grad():
+        a = policy.training_inputs(batch)[1]
+        b = policy.training_inputs(changed)[1]
+    torch.testing.assert_close(a[:, :, :12], b[:, :, :12])
+    assert not torch.allclose(a[:, :, 12:], b[:, :, 12:])
+    policy.reset()
+    g = torch.Generator().manual_seed(0)
+    action = policy.select_action(observation(cfg, g, batch_size=1))
+    assert action.shape == (1, cfg.action_feature.shape[0]) and torch.isfinite(action).all()
+
+
+def test_camera_with_wrong_channel_count_is_refused_naming_it():
+    with pytest.raises(ValueError, match="wrist.*\\(1, 72, 96\\)"):
+        make_policy(cameras={IMG: (3, 96, 128), WRIST: (1, 72, 96)})
+
+
+# ------------------------------------------------------------------------------ observations placed by step
+@pytest.mark.parametrize("kind", ["image", "env_state"])
+def test_sparse_observations_plan_as_if_held(kind):
+    """Observing only some steps (the async policy server's case) gives exactly the plan of
+    observing every step with each missing step holding the latest observation before it."""
+    kw = {"image": None, "env_dim": 6} if kind == "env_state" else {}
+    g = torch.Generator().manual_seed(5)
+    cfg = small_config(**kw)
+    observed = {0: observation(cfg, g), 3: observation(cfg, g), 4: observation(cfg, g), 11: observation(cfg, g)}
+    sparse, dense = make_policy(**kw).eval(), make_policy(**kw).eval()
+    for step, obs in observed.items():
+        sparse_plan = sparse.predict_action_chunk(obs, step=step)
+    held = None
+    for step in range(12):
+        held = observed.get(step, held)
+        dense_plan = dense.predict_action_chunk(held)  # implicit steps 0, 1, 2, ...
+    torch.testing.assert_close(sparse_plan, dense_plan)
+    assert dense._state_history.last_step == 11
+
+
+def test_observation_steps_must_go_forward():
+    policy = make_policy().eval()
+    g = torch.Generator().manual_seed(6)
+    policy.predict_action_chunk(observation(policy.config, g), step=5)
+    policy.predict_action_chunk(observation(policy.config, g), step=5)  # a newer observation of step 5 replaces it
+    with pytest.raises(ValueError, match="step 4 arrived after step 5"):
+        policy.predict_action_chunk(observation(policy.config, g), step=4)
+    policy.reset()
+    policy.predict_action_chunk(observation(policy.config, g), step=4)

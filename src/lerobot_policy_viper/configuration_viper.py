@@ -300,9 +300,9 @@ class ViperConfig(PreTrainedConfig):
                 "Viper needs at least one camera (`observation.images.*`) or `observation.environment_state` "
                 f"among the input features, got {sorted(self.input_features or {})}."
             )
-        shapes = {ft.shape for ft in self.image_features.values()}
-        if len(shapes) > 1:
-            raise ValueError(f"All cameras must have the same shape, got {self.image_features}.")
+        for key, ft in self.image_features.items():
+            if len(ft.shape) != 3 or ft.shape[0] != 3:
+                raise ValueError(f"Camera `{key}` must have shape (3, height, width), got {tuple(ft.shape)}.")
         state_dim = self.robot_state_feature.shape[0]
         segments = self.resolved_state_segments()
         if sum(segments) != state_dim:

@@ -6,6 +6,7 @@ predicts x_pro(n+1..n+N), the exteroceptive features at the sparse steps k, and 
 The policy executes the first mu actions and re-plans (receding horizon).
 """
 
+import bisect
 import copy
 from collections import deque
 from pathlib import Path
@@ -104,7 +105,8 @@ class ViperModel(nn.Module):
 
     Heads: the last N proprio output tokens -> x_pro(n+1..n+N); the output tokens of the last M
     history frames -> exteroceptive features at the M sparse steps k (same order as the targets:
-    camera, target step, row, column); the N query outputs -> u(0..N-1).
+    target step, then the positions P of every camera's layer4 grid, camera by camera); the N
+    query outputs -> u(0..N-1). Cameras may differ in size: each has its own token grid.
     """
 
     def __init__(self, config: ViperConfig):
@@ -131,7 +133,10 @@ class ViperModel(nn.Module):
             )
             self.extero_channels = self.backbone.out_channels
             self.image_proj = nn.Linear(self.extero_channels, d)  # the release's 1x1 conv
-            self.spatial_pos = ACTSinusoidalPositionEmbedding2d(d // 2)
+            self.camera_grids = [self.backbone_grid(ft.shape[-2:]) for ft in config.image_features.values()]
+            sine = ACTSinusoidalPositionEmbedding2d(d // 2)
+            spatial = [sine(torch.zeros(1, 1, h, w)).flatten(2).transpose(1, 2)[0] for h, w in self.camera_grids]
+            self.register_buffer("spatial_pos", torch.cat(spatial), persistent=False)  # (P, D)
         else:
             self.n_cameras = 1
             self.target_backbone = None
@@ -156,11 +161,16 @@ class ViperModel(nn.Module):
         maps = backbone(images.flatten(0, -4))
         return maps.unflatten(0, lead)
 
+    def camera_features(self, frames: list[Tensor], target: bool = False) -> Tensor:
+        """Per-camera frames [(..., 3, h_c, w_c)] -> features (..., P, C) with the positions of
+        every camera's grid concatenated, camera by camera (P = sum_c h'_c * w'_c)."""
+        return torch.cat([grid_tokens(self.encode_images(f, target)) for f in frames], dim=-2)
+
     @staticmethod
-    def backbone_grid(image_hw) -> int:
-        """Number of layer4 positions h' * w' of a ResNet for an (h, w) image (stride 32, rounded up)."""
+    def backbone_grid(image_hw) -> tuple[int, int]:
+        """Layer4 grid (h', w') of a ResNet for an (h, w) image (stride 32, rounded up)."""
         h, w = image_hw
-        return (-(-h // 32)) * (-(-w // 32))
+        return -(-h // 32), -(-w // 32)
 
     @torch.no_grad()
     def update_target_encoder(self) -> None:
@@ -176,16 +186,16 @@ class ViperModel(nn.Module):
     def extero_tokens(self, extero: Tensor) -> Tensor:
         """Exteroceptive input -> tokens (B, T_e, D).
 
-        extero: camera feature maps (B, n_cam, F, C, h', w') -> T_e = n_cam * F * h' * w' tokens in
-        (camera, frame, row, column) order; or environment states (B, F, E) -> T_e = F tokens.
+        extero: camera features (B, F, P, C) -> T_e = F * P tokens in (frame, camera, row,
+        column) order, each with its 2-D sine position and a learned (camera, frame) embedding;
+        or environment states (B, F, E) -> T_e = F tokens.
         """
         if not self.config.uses_images:
             return self.env_proj(extero) + self.frame_pos
-        b, n_cam, n_frames, _, h, w = extero.shape
-        tokens = self.image_proj(extero.flatten(-2).transpose(-1, -2))  # (B, n_cam, F, h'w', D)
-        spatial = self.spatial_pos(extero[0, 0]).flatten(2).transpose(1, 2)  # (1, h'w', D)
-        frame = self.frame_pos.view(n_cam, n_frames, 1, -1)
-        return (tokens + spatial + frame).flatten(1, 3)
+        per_camera = self.frame_pos.view(self.n_cameras, self.n_frames, 1, -1)  # (n_cam, F, 1, D)
+        sizes = [h * w for h, w in self.camera_grids]
+        frame = torch.cat([e.expand(-1, n, -1) for e, n in zip(per_camera, sizes, strict=True)], dim=1)  # (F, P, D)
+        return (self.image_proj(extero) + self.spatial_pos + frame).flatten(1, 2)
 
     # ---- forward
     def forward(self, state_history: Tensor, extero: Tensor, return_layers: bool = False) -> dict[str, Tensor]:
@@ -193,14 +203,14 @@ class ViperModel(nn.Module):
 
         Args:
             state_history: (B, H, S) normalised proprio states x_pro(n-H+1..n).
-            extero: (B, n_cam, F, C, h', w') feature maps of the history frames, or (B, F, E)
-                normalised environment states at those frames.
+            extero: (B, F, P, C) camera features of the history frames (`camera_features`), or
+                (B, F, E) normalised environment states at those frames.
             return_layers: also return every layer's predicted proprio trajectory (paper Fig. 4).
 
         Returns a dict with
             "action": (B, N, A) u(0..N-1);
             "state": (B, N, S) x_pro(n+1..n+N), if `predict_states`;
-            "extero": (B, n_cam, M, h'w', C) or (B, M, E) features at the sparse k, if predicted;
+            "extero": (B, M, P, C) or (B, M, E) features at the sparse k, if predicted;
             "state_layers": (L, B, N, S), if `return_layers` and `predict_states`.
         """
         b, h, _ = state_history.shape
@@ -234,9 +244,13 @@ class ViperModel(nn.Module):
         m = self.n_targets
         if not self.config.uses_images:
             return extero_out[:, -m:]  # (B, M, D)
-        b = extero_out.shape[0]
-        per_frame = extero_out.reshape(b, self.n_cameras, self.n_frames, -1, extero_out.shape[-1])
-        return per_frame[:, :, -m:]  # (B, n_cam, M, h'w', D)
+        per_frame = extero_out.unflatten(1, (self.n_frames, -1))  # (B, F, P, D)
+        return per_frame[:, -m:]  # (B, M, P, D)
+
+
+def grid_tokens(maps: Tensor) -> Tensor:
+    """(..., C, h', w') feature maps -> (..., h'w', C), row-major positions."""
+    return maps.flatten(-2).transpose(-1, -2)
 
 
 # --------------------------------------------------------------------------- cost (eq. 4-7)
@@ -257,7 +271,7 @@ def cost_terms(pred: dict[str, Tensor], ref: dict[str, Tensor], config: ViperCon
         terms["state"] = (pred["state"] - ref["state"]).abs().mean(-1)
     if "extero" in pred:
         sq = (pred["extero"] - ref["extero"]).pow(2)
-        terms["extero"] = sq.mean(-1) if not config.uses_images else sq.mean((-1, -2)).mean(1)
+        terms["extero"] = sq.mean(-1) if not config.uses_images else sq.mean((-1, -2))  # (B, M)
     return terms
 
 
@@ -280,7 +294,7 @@ def stage_costs(terms: dict[str, Tensor], config: ViperConfig) -> Tensor:
 
 
 def target_spread(target: Tensor) -> float:
-    """Collapse indicator of the camera-feature targets (B, n_cam, M, h'w', C): the std over the
+    """Collapse indicator of the camera-feature targets (B, M, P, C): the std over the
     batch of every target entry, averaged. About 1 for informative layer-normalised targets; near 0
     when the backbone maps every image to the same features (a collapsed image term)."""
     return target.std(0).mean().item() if target.shape[0] > 1 else float("nan")
@@ -300,11 +314,16 @@ def viper_loss(terms: dict[str, Tensor], valid: dict[str, Tensor], config: Viper
 class ViperPolicy(PreTrainedPolicy):
     """LeRobot policy around `ViperModel`.
 
-    Inference state: a queue of the last H normalised states, per camera a queue of backbone
-    feature maps of the last (F-1)*stride+1 frames (the backbone runs once per step, on the new
-    frame only), the queue of planned actions, and optionally ACT's temporal ensembler. At an
-    episode's start the histories are filled with copies of the first observation, which is
-    exactly what the dataset gives in training (LeRobot clamps indices to the episode).
+    Inference state: the histories of normalised states and, per camera, of backbone features
+    (the backbone runs once per observation, on the new frame only), each a `StepHistory` that
+    places an observation at its control step; the queue of planned actions; optionally ACT's
+    temporal ensembler. A plan at step t reads the states at t-H+1..t and the frames at t+o for
+    the offsets o; a step that was not observed takes the latest observation before it (a
+    zero-order hold), and steps before the first observation take the first one, which is
+    exactly what the dataset gives in training (LeRobot clamps indices to the episode). When
+    every step is observed (`select_action` in a synchronous loop, steps counted implicitly) no
+    hold ever applies; LeRobot's policy server observes only some steps and passes their step
+    numbers (`lerobot_policy_viper.deploy.policy_server`).
     """
 
     config_class = ViperConfig
@@ -335,9 +354,9 @@ class ViperPolicy(PreTrainedPolicy):
     # ---- inference state
     def reset(self):
         """Clear the histories and planned actions; call at every environment reset."""
-        self._state_queue: deque[Tensor] = deque(maxlen=self.config.proprio_history)
-        span = -self.config.image_history_offsets[0] + 1
-        self._extero_queues: dict[str, deque[Tensor]] = {key: deque(maxlen=span) for key in self._extero_keys}
+        span = max(self.config.proprio_history, -self.config.image_history_offsets[0] + 1)
+        self._state_history = StepHistory(span)
+        self._extero_histories = {key: StepHistory(span) for key in self._extero_keys}
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
         self.last_plan: dict[str, Tensor] | None = None
         if self.temporal_ensembler is not None:
@@ -349,43 +368,46 @@ class ViperPolicy(PreTrainedPolicy):
     def _extero_keys(self) -> list[str]:
         return list(self.config.image_features) if self.config.uses_images else [OBS_ENV_STATE]
 
-    def _observe(self, batch: dict[str, Tensor]) -> None:
-        """Push one observation into the histories (running the backbone on the new frame only)."""
+    @torch.no_grad()
+    def observe(self, batch: dict[str, Tensor], step: int | None = None) -> int:
+        """Place one observation (normalised, batched) in the histories at control step `step`
+        (default: the step after the last one observed; 0 for the first). Runs the backbone on
+        the new frame only. Returns the step."""
+        self.eval()
         check_observation(batch, self.config)
-        self._push(self._state_queue, batch[OBS_STATE])
-        for key, queue in self._extero_queues.items():
-            value = self.model.encode_images(batch[key]) if self.config.uses_images else batch[key]
-            self._push(queue, value)
+        if step is None:
+            step = 0 if self._state_history.last_step is None else self._state_history.last_step + 1
+        self._state_history.put(step, batch[OBS_STATE])
+        for key, history in self._extero_histories.items():
+            history.put(step, grid_tokens(self.model.encode_images(batch[key])) if self.config.uses_images else batch[key])
+        return step
 
-    @staticmethod
-    def _push(queue: deque, value: Tensor) -> None:
-        if not queue:  # episode start: pad the history with the first observation
-            queue.extend([value] * queue.maxlen)
-        else:
-            queue.append(value)
-
-    def _history_inputs(self) -> tuple[Tensor, Tensor]:
-        """(state_history (B, H, S), extero) from the inference histories."""
-        state_history = torch.stack(list(self._state_queue), dim=1)
+    def _history_inputs(self, step: int) -> tuple[Tensor, Tensor]:
+        """(state_history (B, H, S), extero (B, F, P, C) or (B, F, E)) for a plan at `step`."""
+        state_history = torch.stack(self._state_history.window(step, range(1 - self.config.proprio_history, 1)), 1)
         offsets = self.config.image_history_offsets
-        per_key = [torch.stack([q[q.maxlen - 1 + o] for o in offsets], dim=1) for q in self._extero_queues.values()]
-        extero = torch.stack(per_key, dim=1) if self.config.uses_images else per_key[0]
-        return state_history, extero
+        per_key = [torch.stack(h.window(step, offsets), dim=1) for h in self._extero_histories.values()]
+        return state_history, torch.cat(per_key, dim=-2) if self.config.uses_images else per_key[0]
 
     @torch.no_grad()
-    def plan(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        """Observe one step (normalised, batched) and return the model's whole prediction:
-        "action" (B, N, A), "state" (B, N, S) and "extero" where predicted. Kept as `last_plan`."""
+    def plan(self, batch: dict[str, Tensor] | None = None, step: int | None = None) -> dict[str, Tensor]:
+        """Observe `batch` at `step` (if given) and return the model's whole prediction at that step
+        (default: the last step observed): "action" (B, N, A), "state" (B, N, S) and "extero" where
+        predicted. Kept as `last_plan`."""
         self.eval()
-        self._observe(batch)
-        self.last_plan = self.model(*self._history_inputs())
+        if batch is not None:
+            step = self.observe(batch, step)
+        elif self._state_history.last_step is None:
+            raise RuntimeError("Viper cannot plan before its first observation: pass a batch.")
+        step = self._state_history.last_step if step is None else step
+        self.last_plan = self.model(*self._history_inputs(step))
         if self.monitor is not None:
             self.monitor.update(self.last_plan)
         return self.last_plan
 
-    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+    def predict_action_chunk(self, batch: dict[str, Tensor], step: int | None = None, **kwargs) -> Tensor:
         """Observe one step (normalised, batched) and return the planned (B, N, A) actions."""
-        return self.plan(batch)["action"]
+        return self.plan(batch, step)["action"]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -394,7 +416,7 @@ class ViperPolicy(PreTrainedPolicy):
         if self.temporal_ensembler is not None:
             return self.temporal_ensembler.update(self.predict_action_chunk(batch))
         if self._action_queue:
-            self._observe(batch)  # keep the histories current between re-plans
+            self.observe(batch)  # keep the histories current between re-plans
         else:
             actions = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
             self._action_queue.extend(actions.transpose(0, 1))
@@ -415,12 +437,11 @@ class ViperPolicy(PreTrainedPolicy):
         ref["state"], valid["state"] = state[:, h:], ~batch[f"{OBS_STATE}_is_pad"][:, h:]
         hist_idx, target_idx = window_positions(cfg, batch[self._extero_keys[0]].shape[1])
         if cfg.uses_images:
-            images = torch.stack([batch[k] for k in self._extero_keys], dim=1)  # (B, n_cam, T, 3, h, w)
-            extero = self.model.encode_images(images[:, :, hist_idx])
+            extero = self.model.camera_features([batch[k][:, hist_idx] for k in self._extero_keys])  # (B, F, P, C)
             if self.model.n_targets:
-                pads = torch.stack([batch[f"{k}_is_pad"][:, target_idx] for k in self._extero_keys], 1)
-                ref["extero"] = self._image_targets(images[:, :, target_idx], ~pads)
-                valid["extero"] = ~pads.any(1)
+                real = ~torch.stack([batch[f"{k}_is_pad"][:, target_idx] for k in self._extero_keys]).any(0)
+                ref["extero"] = self._image_targets([batch[k][:, target_idx] for k in self._extero_keys], real)
+                valid["extero"] = real
         else:
             env = batch[OBS_ENV_STATE]
             extero = env[:, hist_idx]
@@ -429,17 +450,16 @@ class ViperPolicy(PreTrainedPolicy):
         return state[:, :h], extero, ref, valid
 
     @torch.no_grad()  # targets are never trained through (eq. 5's references)
-    def _image_targets(self, frames: Tensor, real: Tensor) -> Tensor:
-        """Target features (B, n_cam, M, h'w', C) of the target frames (B, n_cam, M, 3, h, w).
+    def _image_targets(self, frames: list[Tensor], real: Tensor) -> Tensor:
+        """Target features (B, M, P, C) of the target frames, one (B, M, 3, h_c, w_c) per camera.
 
-        Only real frames (`real`, (B, n_cam, M)) go through the target encoder, so frames padded
+        Only real target steps (`real`, (B, M)) go through the target encoder, so frames padded
         past an episode's end never enter batch-norm statistics; padded entries stay zero (masked).
         """
-        maps = self.model.encode_images(frames[real], target=True) if real.any() else None
-        c, hw = self.model.extero_channels, self.model.backbone_grid(frames.shape[-2:])
-        target = frames.new_zeros(*real.shape, hw, c)
-        if maps is not None:
-            feats = maps.flatten(-2).transpose(-1, -2)  # (V, h'w', C)
+        p = sum(h * w for h, w in self.model.camera_grids)
+        target = frames[0].new_zeros(*real.shape, p, self.model.extero_channels)
+        if real.any():
+            feats = self.model.camera_features([f[real] for f in frames], target=True)  # (V, P, C)
             target[real] = F.layer_norm(feats, feats.shape[-1:]) if self.config.normalize_image_targets else feats
         return target
 
@@ -481,6 +501,47 @@ class ViperPolicy(PreTrainedPolicy):
             )
         model.load_state_dict(state_dict, strict=True)
         return model
+
+
+# --------------------------------------------------------------------------- inference histories
+class StepHistory:
+    """Observations placed by control step, read back as windows at step offsets.
+
+    `put(step, value)` stores an observation (a later one at the same step replaces it; steps go
+    forward only). `window(t, offsets)` returns, for each offset o, the observation at step t+o,
+    or, where that step was not observed, the latest one before it (zero-order hold); steps
+    before the first observation read the first one (training's clamp to the episode start).
+    Entries more than twice `span` steps behind the newest are dropped (a window may start up to
+    `span` steps before the newest step).
+    """
+
+    def __init__(self, span: int):
+        self.span = span
+        self.steps: list[int] = []
+        self.values: list[Tensor] = []
+
+    @property
+    def last_step(self) -> int | None:
+        return self.steps[-1] if self.steps else None
+
+    def put(self, step: int, value: Tensor) -> None:
+        if self.steps and step < self.steps[-1]:
+            raise ValueError(f"Observation at step {step} arrived after step {self.steps[-1]}: steps must not go "
+                             "back (call reset() at a new episode).")
+        if self.steps and step == self.steps[-1]:
+            self.values[-1] = value
+            return
+        self.steps.append(step)
+        self.values.append(value)
+        while len(self.steps) > 1 and self.steps[1] <= step - 2 * self.span:
+            del self.steps[0], self.values[0]
+
+    def window(self, t: int, offsets) -> list[Tensor]:
+        if not self.steps:
+            raise RuntimeError("No observation yet.")
+        if t < self.steps[-1] - self.span:
+            raise ValueError(f"A window at step {t} is older than the history kept (newest step {self.steps[-1]}).")
+        return [self.values[max(bisect.bisect_right(self.steps, t + o) - 1, 0)] for o in offsets]
 
 
 # --------------------------------------------------------------------------- input handling

@@ -77,3 +77,22 @@ def lerobot_resolver():
     import lerobot.datasets.factory as factory
 
     return getattr(factory.resolve_delta_timestamps, "original", factory.resolve_delta_timestamps)
+
+
+ASYNC_PATCHED_VERSIONS = ("0.6",)  # release series whose policy server accepts a fixed list of policy types
+
+
+def register_async_policy(version: str | None = None) -> bool:
+    """Add "viper" to the async policy server's `SUPPORTED_POLICIES` for LeRobot versions whose
+    server accepts only a fixed list (0.6.x); True if "viper" is accepted afterwards. Needs
+    `lerobot[async]` (grpcio)."""
+    import lerobot
+
+    release = Version(version or lerobot.__version__).release
+    if ".".join(map(str, release[:2])) not in ASYNC_PATCHED_VERSIONS:
+        return False
+    from lerobot.async_inference import constants
+
+    if "viper" not in constants.SUPPORTED_POLICIES:
+        constants.SUPPORTED_POLICIES.append("viper")  # the server module holds this same list object
+    return True

@@ -21,21 +21,30 @@ def make_synthetic_dataset(
     n_episodes: int = 3,
     length: int = 40,
     state_dim: int = 14,
-    env_dim: int = 7,
+    env_dim: int | None = 7,
     image_size: tuple[int, int] | None = (64, 96),
     use_videos: bool = False,
     fps: int = 50,
     seed: int = 0,
+    cameras: dict[str, tuple[int, int]] | None = None,
+    state_names: list[str] | None = None,
 ) -> LeRobotDataset:
-    """Write and finalise a dataset at `root` (which must not exist); `image_size=None` omits the camera."""
+    """Write and finalise a dataset at `root` (which must not exist).
+
+    `image_size=None` omits the top camera; `cameras` ({name: (h, w)}) replaces it with cameras
+    `observation.images.<name>` of any sizes; `env_dim=None` omits the environment state;
+    `state_names` names the joints (as a robot's features would)."""
+    cams = {TOP_CAMERA: image_size} if cameras is None and image_size is not None else {
+        f"{OBS_IMAGES}.{name}": size for name, size in (cameras or {}).items()}
     features = {
-        OBS_STATE: {"dtype": "float32", "shape": (state_dim,), "names": None},
-        OBS_ENV_STATE: {"dtype": "float32", "shape": (env_dim,), "names": None},
-        ACTION: {"dtype": "float32", "shape": (state_dim,), "names": None},
+        OBS_STATE: {"dtype": "float32", "shape": (state_dim,), "names": state_names},
+        ACTION: {"dtype": "float32", "shape": (state_dim,), "names": state_names},
     }
-    if image_size is not None:
-        features[TOP_CAMERA] = {"dtype": "video" if use_videos else "image", "shape": (*image_size, 3),
-                                "names": ["height", "width", "channels"]}
+    if env_dim is not None:
+        features[OBS_ENV_STATE] = {"dtype": "float32", "shape": (env_dim,), "names": None}
+    for key, size in cams.items():
+        features[key] = {"dtype": "video" if use_videos else "image", "shape": (*size, 3),
+                         "names": ["height", "width", "channels"]}
     ds = LeRobotDataset.create(repo_id, fps=fps, features=features, root=root, use_videos=use_videos)
     rng = np.random.default_rng(seed)
     for _ in range(n_episodes):
@@ -44,12 +53,13 @@ def make_synthetic_dataset(
         for t in range(length):
             frame = {
                 OBS_STATE: np.sin(0.1 * t + phase).astype(np.float32),
-                OBS_ENV_STATE: np.cos(0.05 * t + phase[:env_dim]).astype(np.float32),
                 ACTION: np.sin(0.1 * (t + 1) + phase).astype(np.float32),
                 "task": "synthetic task",
             }
-            if image_size is not None:
-                frame[TOP_CAMERA] = _texture(image_size, t, colour, rng)
+            if env_dim is not None:
+                frame[OBS_ENV_STATE] = np.cos(0.05 * t + np.resize(phase, env_dim)).astype(np.float32)
+            for key, size in cams.items():
+                frame[key] = _texture(size, t, colour, rng)
             ds.add_frame(frame)
         ds.save_episode()
     ds.finalize()

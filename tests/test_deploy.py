@@ -159,3 +159,23 @@ def test_robot_client_drives_a_viper_server_end_to_end(checkpoint):
         client.stop()
         servicer.stop()
         server.stop(grace=None).wait()
+
+
+def test_lerobot_rollout_records_an_evaluation_dataset_on_the_mock_robot(checkpoint, tmp_path):
+    """LeRobot 0.6.1's synchronous policy path (`lerobot-rollout`, which replaced `lerobot-record
+    --policy.path`): a Viper checkpoint on the mock robot (6 joints, cameras 96x128 and 72x96),
+    re-planning every 4 steps (mu = 4), writes its evaluation dataset."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "rollout"
+    run([BIN / "lerobot-rollout", "--strategy.type=episodic", f"--policy.path={checkpoint}",
+         "--policy.n_action_steps=4", "--robot.type=viper_mock", "--dataset.repo_id=local/rollout_mock",
+         f"--dataset.root={root}", "--dataset.num_episodes=1", "--dataset.episode_time_s=3",
+         "--dataset.reset_time_s=0", "--dataset.push_to_hub=false", "--dataset.single_task=mock", "--fps=30",
+         "--play_sounds=false"], cwd=tmp_path)
+    ds = LeRobotDataset(repo_id="local/rollout_mock", root=root)
+    assert ds.meta.total_episodes == 1 and ds.meta.total_frames >= 2
+    assert ds.meta.features["observation.images.front"]["shape"] == (96, 128, 3)
+    assert ds.meta.features["observation.images.wrist"]["shape"] == (72, 96, 3)
+    actions = torch.stack([ds[i]["action"] for i in range(len(ds))])
+    assert actions.shape == (ds.meta.total_frames, 6) and torch.isfinite(actions).all()

@@ -48,6 +48,7 @@ class ViperPolicyServer(PolicyServer):
         super().__init__(config)
         self._policy_lock = threading.Lock()  # observations and plans come from different gRPC threads
         self._plan_step: int | None = None
+        self.observations_placed = 0  # since the last client connected
 
     @property
     def serves_viper(self) -> bool:
@@ -55,6 +56,7 @@ class ViperPolicyServer(PolicyServer):
 
     def _reset_server(self) -> None:
         super()._reset_server()
+        self.observations_placed = 0
         if self.serves_viper:
             with self._policy_lock:
                 self.policy.reset()
@@ -70,6 +72,7 @@ class ViperPolicyServer(PolicyServer):
         with self._policy_lock:
             try:
                 self.policy.observe(batch, step=obs.get_timestep())
+                self.observations_placed += 1
             except ValueError as e:  # an observation older than one already placed
                 self.logger.warning(f"Observation #{obs.get_timestep()} not placed in Viper's histories: {e}")
 

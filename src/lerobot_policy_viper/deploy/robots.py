@@ -71,6 +71,7 @@ class ViperAlohaSim(_NoCalibration, Robot):
         super().__init__(config)
         self.config = config
         self.env = None
+        self._connected = False
         self.steps, self.max_reward, self.success = 0, 0.0, False
         self._obs = None
 
@@ -84,30 +85,40 @@ class ViperAlohaSim(_NoCalibration, Robot):
 
     @property
     def is_connected(self) -> bool:
-        return self.env is not None
+        return self._connected
 
     @property
     def done(self) -> bool:
-        """The episode's step budget is spent."""
-        return self.steps >= self.config.max_steps
+        """The episode is over: success (as lerobot-eval ends it) or the step budget is spent."""
+        return self.success or self.steps >= self.config.max_steps
 
     def connect(self, calibrate: bool = True) -> None:
-        from ..tasks.env import AlohaTaskEnv
-
-        self.env = AlohaTaskEnv(self.config.task, observation_height=self.config.image_height,
-                                observation_width=self.config.image_width, render_profile=self.config.render_profile)
-        self._obs, _ = self.env.reset(seed=self.config.seed)
+        """Start a new episode. The simulator is built on first use, in the thread that drives the
+        robot (an EGL context belongs to the thread that made it current: LeRobot's robot client
+        connects in its main thread and observes and acts in its control-loop thread)."""
+        self.disconnect()
+        self._connected = True
         self.steps, self.max_reward, self.success = 0, 0.0, False
 
-    def get_observation(self) -> dict:
-        if self.env is None:
+    def _env(self):
+        if not self._connected:
             raise ConnectionError(f"{self} is not connected.")
+        if self.env is None:
+            from ..tasks.env import AlohaTaskEnv
+
+            self.env = AlohaTaskEnv(self.config.task, observation_height=self.config.image_height,
+                                    observation_width=self.config.image_width,
+                                    render_profile=self.config.render_profile)
+            self._obs, _ = self.env.reset(seed=self.config.seed)
+        return self.env
+
+    def get_observation(self) -> dict:
+        self._env()
         return {**dict(zip(JOINTS, self._obs["agent_pos"].tolist(), strict=True)),
                 TOP_CAMERA: self._obs["pixels"][TOP_CAMERA]}
 
     def send_action(self, action: dict) -> dict:
-        if self.env is None:
-            raise ConnectionError(f"{self} is not connected.")
+        self._env()
         values = _check_action(action, list(JOINTS))
         if not self.done:
             self._obs, reward, success, _, _ = self.env.step(values)
@@ -120,6 +131,7 @@ class ViperAlohaSim(_NoCalibration, Robot):
         if self.env is not None:
             self.env.close()
             self.env = None
+        self._connected = False
 
 
 # --------------------------------------------------------------------------- a mock robot

@@ -218,7 +218,6 @@ def test_perturbations_act_on_the_simulation():
 
 
 @pytest.mark.slow
-@pytest.mark.slow
 def test_out_of_order_and_same_replan_perturbations_are_analysed(trained):
     """Before: the interval ends were sorted but zipped with unsorted starts -> an empty slice and
     a ValueError from np.argmax."""
@@ -256,3 +255,61 @@ def test_clear_errors(trained, tmp_path):
     act.save_pretrained(tmp_path / "act")
     with pytest.raises(ValueError, match="'act' checkpoint"):
         analyse(tmp_path / "act", "TransferCube-v0", data, [])
+
+
+# ------------------------------------------------------------------------------ the suite
+def _report(v, nominal, step_of_perturbation=3):
+    """A StabilityReport-shaped dict with V_N `v` at re-plans 0..len(v)-1 (mu = 1, l = 0.1 V_N)."""
+    from lerobot_policy_viper.stability.lyapunov import perturbation_summary
+
+    v = np.asarray(v, float)
+    pert = perturbation_summary(v, step_of_perturbation, len(v), band=0.5, window=40)
+    return {"steps": [{"step": i, "V_N": float(x), "V_N_nominal": float(n), "l": 0.1 * float(x)}
+                      for i, (x, n) in enumerate(zip(v, nominal, strict=True))],
+            "summary": {"perturbations": [pert.__dict__], "success": False, "nominal_success": True, "replans": len(v),
+                        "alignment": "none", "pairing": "nmpc", "alpha_percentiles": {"50": 0.3}}}
+
+
+def test_suite_case_figures_from_a_report():
+    from lerobot_policy_viper.stability.suite import Case, case_row, markdown, summarise
+
+    case = Case("trained", "TransferCube-v0", "push", 100_000, 1)
+    #       before   | perturbation: rises, then falls back by 10% per re-plan
+    v = [1.0, 1.0, 1.0, 3.0, 2.7, 2.43, 2.19, 1.97, 1.77, 1.59, 1.43, 1.29, 1.16]
+    row = case_row(_report(v, [1.0] * len(v)), case, step=3, band=0.5)
+    assert row["rose"] and row["rise_ratio"] == pytest.approx(3.0)
+    assert row["reentry_replans"] == 7  # first V_N <= 1.5 (the bounded region): index 10
+    # falling interval: re-plans 3..10; V(n) - V(n+1) ~ 0.1 V(n) = l(n): eq. 10 holds for both alphas
+    assert row["eq10_falling"] == {"0.1": 1.0, "0.5": 1.0}
+    # never back in the bounded region: the falling interval runs to the end of the episode
+    stuck = case_row(_report([1.0, 1.0, 1.0, 3.0, 2.95, 2.9, 2.92, 2.94, 2.96], [1.0] * 9), case, step=3, band=0.5)
+    assert stuck["reentry_replans"] is None and stuck["falling_replans"] == 6
+    # decreases of 0.05 at re-plans 3 and 4 meet alpha = 0.1 (>= 0.03) but not 0.5 (>= 0.15); then V_N rises
+    assert stuck["eq10_falling"] == {"0.1": pytest.approx(2 / 5), "0.5": 0.0}
+    rising = stuck
+    summary = summarise([row, rising | {"seed": 100_001, "key": "x"}])
+    assert summary[0]["rose"] == 2 and summary[0]["reentered"] == 1
+    table = markdown(summary, "TransferCube-v0")
+    assert "| trained | push | 1 | 2/2 |" in table
+
+
+@pytest.mark.slow
+def test_suite_cli_runs_resumes_and_reports(trained, tmp_path):
+    ckpt, data = trained
+    results, dest = tmp_path / "suite.jsonl", tmp_path / "report"
+    cmd = [BIN / "viper-stability", "suite", "--checkpoint", f"TransferCube-v0={ckpt}",
+           "--dataset", f"TransferCube-v0={data}", "--early-checkpoint", f"TransferCube-v0={ckpt}",
+           "--policies", "trained", "noise", "early", "--kinds", "push", "gripper", "--seeds", "1", "--mu", "1",
+           "--step", "15", "--steps", "40", "--results", results, "--dest", dest]
+    run(cmd)
+    rows = [json.loads(line) for line in results.read_text().splitlines()]
+    assert sorted(r["key"] for r in rows) == sorted(
+        f"{p}/TransferCube-v0/{k}/seed100000/mu1" for p in ("trained", "noise", "early") for k in ("push", "gripper"))
+    assert all(r["applied"] and r["trace"]["dt"][0] <= 0 for r in rows)
+    run(cmd)  # resumes: nothing is run twice
+    assert len(results.read_text().splitlines()) == len(rows)
+    text = (dest / "README.md").read_text()
+    assert "| noise | push | 1 |" in text and "![TransferCube-v0](TransferCube-v0.png)" in text
+    assert (dest / "TransferCube-v0.png").read_bytes()[:4] == b"\x89PNG"
+    bad = run([BIN / "viper-stability", "suite", "--checkpoint", f"Nope={ckpt}"], check=False)
+    assert bad.returncode == 2 and "Nope" in bad.stderr

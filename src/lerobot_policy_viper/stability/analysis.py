@@ -153,9 +153,13 @@ def paired(plan: dict[str, torch.Tensor], measured_state: torch.Tensor, pairing:
 
 
 def _rollout(policy, pre, post, env: AlohaTaskEnv, seed: int, perturbations: list[Perturbation], reference,
-             stats, max_steps: int, alignment: str = "none", pairing: str = "nmpc"
+             stats, max_steps: int, alignment: str = "none", pairing: str = "nmpc", noise_from: int | None = None
              ) -> tuple[list[int], np.ndarray, bool]:
-    """One closed-loop episode; returns (re-plan steps, stage costs (re-plans, N), success)."""
+    """One closed-loop episode; returns (re-plan steps, stage costs (re-plans, N), success).
+
+    `noise_from`: from that step on, the executed actions are uniform noise over the action space
+    (a control that should fail: the plans are still scored, the robot no longer follows them)."""
+    noise = np.random.default_rng(seed)
     cfg, n = policy.config, policy.config.horizon
     costs, plan_steps = [], []
     ref_states = _norm(reference.states, OBS_STATE, stats)[0]
@@ -185,6 +189,8 @@ def _rollout(policy, pre, post, env: AlohaTaskEnv, seed: int, perturbations: lis
     def override(t, action):
         for p in perturbations:
             action = p.override(t, action)
+        if noise_from is not None and t >= noise_from:
+            action = noise.uniform(env.action_space.low, env.action_space.high)
         return action
 
     episode = run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, on_action=score_replan,
@@ -195,14 +201,15 @@ def _rollout(policy, pre, post, env: AlohaTaskEnv, seed: int, perturbations: lis
 def analyse(checkpoint: str | Path, task: str, dataset: str | Path, perturbations: list[Perturbation],
             seed: int = 100_000, alpha: float = 0.5, max_steps: int = EPISODE_STEPS, neighbours: int = 5,
             window: int = 40, band: float = 0.5, alignment: str = "none", pairing: str = "nmpc",
-            mu: int | None = None) -> StabilityReport:
+            mu: int | None = None, noise_after_perturbation: bool = False) -> StabilityReport:
     """Run the checkpoint on `task` with `perturbations` and score every re-plan (see module doc).
 
     The same seed is also run without perturbations, for comparison (`V_N_nominal`). After each
     perturbation the bounded region is V_N <= (1 + band) * V_N before it (`lyapunov.perturbation_summary`).
     `alignment` ("none": reference time = episode step; "phase": `align`), `pairing`
     (`lyapunov.PAIRINGS`) and `mu` (actions executed per re-plan; default the checkpoint's) are
-    recorded in the report.
+    recorded in the report. `noise_after_perturbation` replaces the executed actions by uniform
+    noise from the first perturbation on (a control for which the analysis must report failure).
     """
     if alignment not in ALIGNMENTS:
         raise ValueError(f"Unknown alignment {alignment!r}; valid: {ALIGNMENTS}.")
@@ -226,8 +233,9 @@ def analyse(checkpoint: str | Path, task: str, dataset: str | Path, perturbation
     options = dict(alignment=alignment, pairing=pairing)
     nominal_steps, nominal_costs, nominal_success = _rollout(policy, pre, post, env, seed, [], reference, stats,
                                                              max_steps, **options)
+    noise_from = min(p.step for p in perturbations) if noise_after_perturbation and perturbations else None
     plan_steps, costs, success = _rollout(policy, pre, post, env, seed, perturbations, reference, stats, max_steps,
-                                          **options)
+                                          noise_from=noise_from, **options)
     env.close()
 
     v, l0, v_nom = costs.sum(1), first_stages(costs, mu), nominal_costs.sum(1)
@@ -250,6 +258,7 @@ def analyse(checkpoint: str | Path, task: str, dataset: str | Path, perturbation
         "mu": mu,
         "alignment": alignment,
         "pairing": pairing,
+        "noise_after_perturbation": noise_after_perturbation,
         "v_n": "N * J_N on the predicted sequence (lyapunov module doc)",
         "bounded_region_band": band,
         "fraction_eq10": float(holds.mean()) if holds.size else None,

@@ -3,20 +3,27 @@
     viper-stability rollout --checkpoint CKPT [--checkpoint CKPT2 ...] --task TransferCube-v0 \\
         --dataset DATA --perturb push:150:0:0.03,0,0 --perturb gripper:250:left:30 --out outputs/stability
     viper-stability layers --checkpoint CKPT --dataset DATA --index 120 --out outputs/stability/fig4.png
+    viper-stability suite --checkpoint TransferCube-v0=CKPT --dataset TransferCube-v0=DATA [--checkpoint ...] \
+        [--early-checkpoint TransferCube-v0=CKPT50 --policies trained early noise] --seeds 10 --mu 1 5
 
 Perturbations: push:STEP:OBJECT:DX,DY,DZ | joints:STEP:ARM:RADIANS[,..6] | gripper:STEP:ARM:DURATION.
 """
 
 import argparse
 import json
+import os
+import platform
+import shlex
 import sys
 from pathlib import Path
 
 from ..tasks.constants import EPISODE_STEPS
-from .analysis import ALIGNMENTS, Perturbation, analyse
+from ..tasks.tasks import get_task
+from .analysis import ALIGNMENTS, KINDS, Perturbation, analyse
 from .lyapunov import PAIRINGS
 from .layers import layer_pca_figure
 from .plots import plot_stability
+from .suite import POLICIES, run_suite, write_report
 
 
 def parser() -> argparse.ArgumentParser:
@@ -39,6 +46,21 @@ def parser() -> argparse.ArgumentParser:
                         "with the predicted x(n+k+1) (shifted, as the training loss)")
     r.add_argument("--mu", type=int, default=None, help="actions executed per re-plan (default: the checkpoint's)")
     r.add_argument("--out", type=Path, default=Path("outputs/stability"))
+    su = sub.add_parser("suite", help="tasks x perturbation kinds x seeds x mu, with failing controls; tables + figures")
+    su.add_argument("--checkpoint", action="append", default=[], metavar="TASK=PATH", help="trained checkpoint per task")
+    su.add_argument("--dataset", action="append", default=[], metavar="TASK=PATH", help="demonstrations per task")
+    su.add_argument("--early-checkpoint", action="append", default=[], metavar="TASK=PATH",
+                    help="control checkpoint per task (e.g. after 50 training steps), for --policies early")
+    su.add_argument("--policies", nargs="+", choices=POLICIES, default=["trained", "noise"])
+    su.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS))
+    su.add_argument("--seeds", type=int, default=10, help="seeds 100000.. per case")
+    su.add_argument("--mu", type=int, nargs="+", default=[1, 5])
+    su.add_argument("--step", type=int, default=120, help="step of the perturbation")
+    su.add_argument("--steps", type=int, default=EPISODE_STEPS, help="episode length")
+    su.add_argument("--results", type=Path, default=Path("outputs/stability_suite/results.jsonl"))
+    su.add_argument("--dest", type=Path, default=Path("benchmarks/results/stability_suite"))
+    su.add_argument("--report-only", action="store_true", help="write the tables and figures from --results")
+    su.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     lay = sub.add_parser("layers", help="PCA of every layer's predicted proprio trajectory (Fig. 4)")
     lay.add_argument("--checkpoint", required=True)
     lay.add_argument("--dataset", required=True)
@@ -47,12 +69,41 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _per_task(pairs: list[str], flag: str) -> dict[str, str]:
+    out = {}
+    for pair in pairs:
+        task, sep, path = pair.partition("=")
+        if not sep or not path:
+            raise ValueError(f"{flag} takes TASK=PATH, got {pair!r}.")
+        get_task(task)  # unknown task names list the valid ones
+        out[task] = path
+    return out
+
+
+def suite(args) -> int:
+    if not args.report_only:
+        checkpoints = _per_task(args.checkpoint, "--checkpoint")
+        if not checkpoints:
+            raise ValueError("--checkpoint TASK=PATH is required (repeat per task).")
+        run_suite(checkpoints, _per_task(args.dataset, "--dataset"), args.results, args.kinds,
+                  list(range(100_000, 100_000 + args.seeds)), args.mu, args.policies,
+                  early=_per_task(args.early_checkpoint, "--early-checkpoint"), step=args.step, max_steps=args.steps,
+                  note=args.note, log=lambda line: print(line, flush=True))
+    command = "viper-stability " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    machine = f"{platform.machine()} {os.cpu_count()}-core CPU"
+    for path in write_report(args.results, args.dest, command, machine):
+        print(f"wrote {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         if args.command == "layers":
             print(f"wrote {layer_pca_figure(args.checkpoint, args.dataset, args.index, args.out)}")
             return 0
+        if args.command == "suite":
+            return suite(args)
         perturbations = [Perturbation.parse(t) for t in args.perturb]
         reports = []
         for ckpt in args.checkpoint:

@@ -81,3 +81,38 @@ def plot_layer_pca(layers: np.ndarray, truth: np.ndarray, path: str | Path) -> P
         axes[i].set_xlabel(f"PC1 ({100 * ratio[0]:.1f}%)", fontsize=8)
     axes[0].set_ylabel(f"PC2 ({100 * ratio[1]:.1f}%)", fontsize=8)
     return _save(fig, path)
+
+
+def plot_suite(rows: list[dict], path: str | Path, title: str) -> Path:
+    """Fig. 6 over seeds: V_N against steps since the perturbation, median and interquartile band,
+    per perturbation kind (columns) and policy / mu (colours), unperturbed runs dotted."""
+    kinds = sorted({r["kind"] for r in rows})
+    fig, axes = plt.subplots(1, len(kinds), figsize=(5 * len(kinds), 3.6), squeeze=False)
+    colours = iter(plt.rcParams["axes.prop_cycle"].by_key()["color"] * 4)
+    for (policy, mu) in sorted({(r["policy"], r["mu"]) for r in rows}):
+        colour = next(colours)
+        for ax, kind in zip(axes[0], kinds, strict=True):
+            group = [r for r in rows if r["kind"] == kind and r["policy"] == policy and r["mu"] == mu]
+            if not group:
+                continue
+            grid = np.array(sorted({d for r in group for d in r["trace"]["dt"]}))
+            for key, style in (("v", "-"), ("v_nominal", ":")):
+                curves = np.array([np.interp(grid, r["trace"]["dt"], [np.nan if x is None else x for x in r["trace"][key]],
+                                             left=np.nan, right=np.nan) for r in group])
+                with np.errstate(all="ignore"):
+                    lo, med, hi = np.nanpercentile(curves, [25, 50, 75], axis=0)
+                label = f"{policy}, mu={mu}" + (" (unperturbed)" if key == "v_nominal" else f", {len(group)} seeds")
+                ax.plot(grid, med, style, color=colour, lw=1.4, label=label)
+                if key == "v":
+                    ax.fill_between(grid, lo, hi, color=colour, alpha=0.2, lw=0)
+    for ax, kind in zip(axes[0], kinds, strict=True):
+        ax.axvline(0, color="tab:orange", ls="--", lw=1)
+        ax.set_title(f"{title}: {kind}")
+        ax.set_xlabel("steps since the perturbation")
+        ax.set_ylabel("$V_N$ (median, IQR band)")
+        ax.grid(alpha=0.3)
+    axes[0, -1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

@@ -1,0 +1,188 @@
+"""`viper-stability suite`: the stability analysis over tasks x perturbation kinds x seeds x mu,
+on trained checkpoints and on controls that should fail, with one table and one Fig. 6-style
+figure per task.
+
+A case is (policy, task, kind, seed, mu). `policy` is "trained" (the checkpoint given for the
+task), "early" (a control checkpoint, e.g. after 50 training steps) or "noise" (the trained
+checkpoint whose executed actions are uniform noise from the perturbation on). Each finished
+case is appended to a JSONL results file, so an interrupted suite resumes where it stopped.
+
+Per case (from `analysis.analyse`, reference time = episode step, NMPC pairing unless asked):
+- rose: V_N's peak within `window` re-plans after the perturbation exceeds V_N just before it;
+- re-plans (and steps) from the perturbation until V_N is back in the bounded region
+  V_N <= (1 + band) V_N(before);
+- the fraction of re-plans in the falling interval (the peak to the re-entry, or to the end of
+  the episode if V_N never re-enters) at which eq. 10 holds, for alpha = 0.1 and 0.5;
+- alpha(n) percentiles over the episode; success with and without the perturbation.
+"""
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..tasks.constants import EPISODE_STEPS
+from .analysis import KINDS, Perturbation, analyse
+from .lyapunov import decrease_holds
+
+POLICIES = ("trained", "early", "noise")
+ALPHAS = (0.1, 0.5)
+TRACE = (-20, 120)  # steps around the perturbation kept for the figures
+
+
+def perturbation(kind: str, step: int) -> Perturbation:
+    """The suite's perturbation of each kind: a 5 cm push of the first object along x, a 0.15 rad
+    offset of every right-arm joint, the right gripper held open for 30 steps."""
+    if kind == "push":
+        return Perturbation("push", step, 0, (0.05, 0.0, 0.0))
+    if kind == "joints":
+        return Perturbation("joints", step, "right", (0.15,))
+    if kind == "gripper":
+        return Perturbation("gripper", step, "right", duration=30)
+    raise ValueError(f"Unknown perturbation kind {kind!r}; valid: {KINDS}.")
+
+
+@dataclass(frozen=True)
+class Case:
+    policy: str
+    task: str
+    kind: str
+    seed: int
+    mu: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.policy}/{self.task}/{self.kind}/seed{self.seed}/mu{self.mu}"
+
+
+def cases(tasks: list[str], kinds: list[str], seeds: list[int], mus: list[int], policies: list[str]) -> list[Case]:
+    for p in policies:
+        if p not in POLICIES:
+            raise ValueError(f"Unknown suite policy {p!r}; valid: {POLICIES}.")
+    return [Case(p, t, k, s, m) for p in policies for t in tasks for k in kinds for m in mus for s in seeds]
+
+
+def case_row(report: dict, case: Case, step: int, band: float) -> dict:
+    """The suite's figures for one analysed case (`StabilityReport.to_dict()`)."""
+    s = report["summary"]
+    pert = s["perturbations"][0]
+    steps = np.array([r["step"] for r in report["steps"]])
+    v = np.array([r["V_N"] for r in report["steps"]])
+    l0 = np.array([r["l"] for r in report["steps"]])
+    nominal = np.array([np.nan if r["V_N_nominal"] is None else r["V_N_nominal"] for r in report["steps"]])
+    row = {"key": case.key, **asdict(case), "perturb_step": step, "band": band, "success": s["success"],
+           "nominal_success": s["nominal_success"], "replans": s["replans"], "alignment": s["alignment"],
+           "pairing": s["pairing"], "alpha_percentiles": s["alpha_percentiles"]}
+    keep = (steps >= step + TRACE[0]) & (steps <= step + TRACE[1])
+    row["trace"] = {"dt": (steps[keep] - step).tolist(), "v": v[keep].round(5).tolist(),
+                    "v_nominal": np.where(np.isnan(nominal[keep]), None, nominal[keep].round(5)).tolist()}
+    if pert["at"] is None:  # success before the perturbation: nothing to measure
+        return row | {"applied": False}
+    at, peak = pert["at"], pert["at"] + int(np.argmax(v[pert["at"]:pert["at"] + 40]))
+    reentry = pert["reentry_steps"]
+    end = min(len(v), at + reentry + 1) if reentry is not None else len(v)
+    falling = {str(a): (float(decrease_holds(v[peak:end], l0[peak:end], a).mean()) if end - peak > 1 else None)
+               for a in ALPHAS}
+    return row | {"applied": True, "v_before": pert["v_before"], "v_peak": pert["v_peak"],
+                  "rose": pert["v_peak"] > pert["v_before"], "rise_ratio": pert["v_peak"] / max(pert["v_before"], 1e-9),
+                  "reentry_replans": reentry, "reentry_steps": None if reentry is None else reentry * case.mu,
+                  "falling_replans": end - peak, "eq10_falling": falling}
+
+
+def finished(results: Path) -> set[str]:
+    return {json.loads(line)["key"] for line in results.read_text().splitlines()} if results.is_file() else set()
+
+
+def run_suite(checkpoints: dict[str, str], datasets: dict[str, str], results: Path, kinds: list[str],
+              seeds: list[int], mus: list[int], policies: list[str], early: dict[str, str] | None = None,
+              step: int = 120, band: float = 0.5, max_steps: int = EPISODE_STEPS, note: str = "",
+              log=print) -> Path:
+    """Run every case not yet in `results` (JSONL, appended case by case)."""
+    missing = [t for t in checkpoints if t not in datasets]
+    if missing:
+        raise ValueError(f"No dataset given for tasks {missing} (needed for the reference).")
+    if "early" in policies and not early:
+        raise ValueError("Policy 'early' needs --early-checkpoint TASK=path.")
+    done = finished(results)
+    results.parent.mkdir(parents=True, exist_ok=True)
+    todo = [c for c in cases(list(checkpoints), kinds, seeds, mus, policies) if c.key not in done]
+    for i, case in enumerate(todo, 1):
+        ckpt = early[case.task] if case.policy == "early" else checkpoints[case.task]
+        report = analyse(ckpt, case.task, datasets[case.task], [perturbation(case.kind, step)], seed=case.seed,
+                         alpha=0.5, max_steps=max_steps, band=band, mu=case.mu,
+                         noise_after_perturbation=case.policy == "noise").to_dict()
+        row = case_row(report, case, step, band) | {"checkpoint": str(ckpt), "note": note}
+        with open(results, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        log(f"[{i}/{len(todo)}] {case.key}: success={row['success']} rose={row.get('rose')} "
+            f"re-entry={row.get('reentry_replans')} eq10(falling, a=0.5)={row.get('eq10_falling', {}).get('0.5')}")
+    return results
+
+
+# --------------------------------------------------------------------------- report
+def _median(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.median(values)) if values else None
+
+
+def _fmt(x, spec=".2f") -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """One line per (task, policy, kind, mu) over its seeds."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["task"], r["policy"], r["kind"], r["mu"]), []).append(r)
+    out = []
+    for (task, policy, kind, mu), rs in sorted(groups.items()):
+        applied = [r for r in rs if r.get("applied")]
+        alpha50 = [r["alpha_percentiles"].get("50", r["alpha_percentiles"].get(50)) for r in rs if r["alpha_percentiles"]]
+        out.append({
+            "task": task, "policy": policy, "kind": kind, "mu": mu, "seeds": len(rs), "applied": len(applied),
+            "rose": sum(bool(r["rose"]) for r in applied),
+            "rise_ratio_median": _median([r["rise_ratio"] for r in applied]),
+            "reentered": sum(r["reentry_replans"] is not None for r in applied),
+            "reentry_steps_median": _median([r["reentry_steps"] for r in applied]),
+            "eq10_falling_median": {a: _median([r["eq10_falling"][a] for r in applied]) for a in map(str, ALPHAS)},
+            "alpha_median_of_medians": _median(alpha50),
+            "success": sum(bool(r["success"]) for r in rs), "nominal_success": sum(bool(r["nominal_success"]) for r in rs),
+        })
+    return out
+
+
+def markdown(summary: list[dict], task: str) -> str:
+    head = ("| policy | perturbation | mu | V_N rose | median peak / before | back in bounded region | median steps to re-entry "
+            "| eq. 10 in falling interval, alpha 0.1 / 0.5 (median) | median alpha(n) | success perturbed / unperturbed |\n"
+            "|---|---|---|---|---|---|---|---|---|---|\n")
+    lines = []
+    for s in (s for s in summary if s["task"] == task):
+        eq = s["eq10_falling_median"]
+        lines.append(
+            f"| {s['policy']} | {s['kind']} | {s['mu']} | {s['rose']}/{s['applied']} | {_fmt(s['rise_ratio_median'])} "
+            f"| {s['reentered']}/{s['applied']} | {_fmt(s['reentry_steps_median'], '.0f')} "
+            f"| {_fmt(eq['0.1'], '.0%')} / {_fmt(eq['0.5'], '.0%')} | {_fmt(s['alpha_median_of_medians'])} "
+            f"| {s['success']}/{s['seeds']} / {s['nominal_success']}/{s['seeds']} |")
+    return head + "\n".join(lines) + "\n"
+
+
+def write_report(results: Path, dest: Path, command: str = "", machine: str = "") -> list[Path]:
+    """Tables (README.md, summary.json) and one figure per task into `dest`, from `results` alone."""
+    from .plots import plot_suite
+
+    rows = [json.loads(line) for line in results.read_text().splitlines()]
+    summary = summarise(rows)
+    dest.mkdir(parents=True, exist_ok=True)
+    written = []
+    text = [f"# Stability suite\n\nCommand: `{command}`\n\nMachine: {machine}\n\n"
+            "Reference time = episode step (`--align none`), NMPC pairing, bounded region "
+            f"V_N <= (1 + {rows[0]['band'] if rows else 0.5}) V_N(before), perturbation at step "
+            f"{rows[0]['perturb_step'] if rows else '-'}. 'trained': the task's checkpoint; 'early': a control "
+            "checkpoint; 'noise': the trained checkpoint with uniform-noise actions from the perturbation on.\n"]
+    for task in sorted({r["task"] for r in rows}):
+        text.append(f"\n## {task}\n\n" + markdown(summary, task) + f"\n![{task}]({task}.png)\n")
+        written.append(plot_suite([r for r in rows if r["task"] == task], dest / f"{task}.png", task))
+    (dest / "README.md").write_text("".join(text))
+    (dest / "summary.json").write_text(json.dumps(summary, indent=1))
+    return [dest / "README.md", dest / "summary.json", *written]

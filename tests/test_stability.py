@@ -313,3 +313,36 @@ def test_suite_cli_runs_resumes_and_reports(trained, tmp_path):
     assert (dest / "TransferCube-v0.png").read_bytes()[:4] == b"\x89PNG"
     bad = run([BIN / "viper-stability", "suite", "--checkpoint", f"Nope={ckpt}"], check=False)
     assert bad.returncode == 2 and "Nope" in bad.stderr
+
+
+# ------------------------------------------------------------------------------ the monitor as a predictor
+def test_alarm_rules_and_their_scores():
+    from lerobot_policy_viper.stability.monitor_eval import first_alarm, score
+
+    calm = [1.0, 1.1, 1.0, 1.1, 1.0] * 6
+    climb = [1.0] * 20 + [1.2, 1.5, 2.0, 3.0, 4.5, 6.0]
+    assert first_alarm(np.array(calm), patience=2, tau=1.0) is None  # never two rises in a row
+    assert first_alarm(np.array(climb), patience=3, tau=1.0) == 22
+    assert first_alarm(np.array(climb), patience=3, tau=2.5) == 23  # V_N must also exceed 2.5 x baseline
+    rows = [{"v_n": climb, "success": False, "steps": 300, "plan_steps": list(range(100, 126))},
+            {"v_n": calm, "success": True, "steps": 200, "plan_steps": list(range(30))},
+            {"v_n": climb, "success": True, "steps": 260, "plan_steps": list(range(26))},
+            {"v_n": calm, "success": False, "steps": 400, "plan_steps": list(range(30))}]
+    s = score(rows, patience=3, tau=1.0)
+    assert (s.alarms, s.precision, s.recall, s.false_alarm_rate) == (2, 0.5, 0.5, 0.5)
+    assert s.median_lead_steps == 300 - 122
+
+
+@pytest.mark.slow
+def test_monitor_cli_records_episodes_and_reports(trained, tmp_path):
+    ckpt, data = trained
+    results, dest = tmp_path / "episodes.jsonl", tmp_path / "monitor"
+    run([BIN / "viper-stability", "monitor", "--checkpoint", ckpt, "--task", "TransferCube-v0", "--dataset", data,
+         "--kinds", "none", "push", "--seeds", "2", "--step", "10", "--steps", "30", "--results", results,
+         "--dest", dest])
+    rows = [json.loads(line) for line in results.read_text().splitlines()]
+    assert [(r["kind"], r["seed"]) for r in rows] == [("none", 100000), ("none", 100001), ("push", 100000), ("push", 100001)]
+    assert all(len(r["v_n"]) == len(r["plan_steps"]) > 10 for r in rows)
+    text = (dest / "README.md").read_text()
+    assert "4 episodes" in text and "| 3 | 2.0 |" in text
+    assert (dest / "monitor_roc.png").read_bytes()[:4] == b"\x89PNG"

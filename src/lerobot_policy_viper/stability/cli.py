@@ -5,6 +5,7 @@
     viper-stability layers --checkpoint CKPT --dataset DATA --index 120 --out outputs/stability/fig4.png
     viper-stability suite --checkpoint TransferCube-v0=CKPT --dataset TransferCube-v0=DATA [--checkpoint ...] \
         [--early-checkpoint TransferCube-v0=CKPT50 --policies trained early noise] --seeds 10 --mu 1 5
+    viper-stability monitor --checkpoint CKPT --task TransferCube-v0 --dataset DATA --seeds 25
 
 Perturbations: push:STEP:OBJECT:DX,DY,DZ | joints:STEP:ARM:RADIANS[,..6] | gripper:STEP:ARM:DURATION.
 """
@@ -23,6 +24,8 @@ from .analysis import ALIGNMENTS, KINDS, Perturbation, analyse
 from .lyapunov import PAIRINGS
 from .layers import layer_pca_figure
 from .plots import plot_stability
+from .monitor_eval import record_episodes
+from .monitor_eval import write_report as monitor_report
 from .suite import POLICIES, run_suite, write_report
 
 
@@ -61,6 +64,18 @@ def parser() -> argparse.ArgumentParser:
     su.add_argument("--dest", type=Path, default=Path("benchmarks/results/stability_suite"))
     su.add_argument("--report-only", action="store_true", help="write the tables and figures from --results")
     su.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
+    mo = sub.add_parser("monitor", help="the runtime monitor as a failure predictor: precision, recall, ROC")
+    mo.add_argument("--checkpoint", required=True)
+    mo.add_argument("--task", required=True)
+    mo.add_argument("--dataset", required=True)
+    mo.add_argument("--kinds", nargs="+", choices=("none", *KINDS), default=["none", *KINDS])
+    mo.add_argument("--seeds", type=int, default=25, help="seeds 100000.. per kind")
+    mo.add_argument("--step", type=int, default=120, help="step of the perturbation")
+    mo.add_argument("--steps", type=int, default=EPISODE_STEPS, help="episode length")
+    mo.add_argument("--results", type=Path, default=Path("outputs/stability_monitor/episodes.jsonl"))
+    mo.add_argument("--dest", type=Path, default=Path("benchmarks/results/stability_monitor"))
+    mo.add_argument("--report-only", action="store_true")
+    mo.add_argument("--note", default="nothing else running")
     lay = sub.add_parser("layers", help="PCA of every layer's predicted proprio trajectory (Fig. 4)")
     lay.add_argument("--checkpoint", required=True)
     lay.add_argument("--dataset", required=True)
@@ -96,6 +111,18 @@ def suite(args) -> int:
     return 0
 
 
+def monitor(args) -> int:
+    get_task(args.task)
+    if not args.report_only:
+        record_episodes(args.checkpoint, args.task, args.dataset, list(range(100_000, 100_000 + args.seeds)),
+                        args.kinds, args.step, args.results, max_steps=args.steps, note=args.note,
+                        log=lambda line: print(line, flush=True))
+    command = "viper-stability " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    for path in monitor_report(args.results, args.dest, command, f"{platform.machine()} {os.cpu_count()}-core CPU"):
+        print(f"wrote {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
@@ -104,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.command == "suite":
             return suite(args)
+        if args.command == "monitor":
+            return monitor(args)
         perturbations = [Perturbation.parse(t) for t in args.perturb]
         reports = []
         for ckpt in args.checkpoint:

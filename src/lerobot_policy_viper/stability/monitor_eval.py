@@ -1,0 +1,161 @@
+"""Is the runtime monitor a failure predictor? Record its V_N over many episodes, perturbed and
+not, then score alarm rules offline.
+
+Per episode the monitor (`StabilityMonitor`, plan consistency: each plan against the previous
+plan shifted by mu) gives V_N at every re-plan; the episode's outcome is success or failure.
+An alarm rule (patience p, threshold tau) fires at the first re-plan where V_N has grown over
+the last p re-plans and exceeds tau times the episode's median V_N over its first `baseline`
+re-plans. Over the episodes:
+
+- precision: of the episodes with an alarm, the fraction that failed;
+- recall: of the failed episodes, the fraction with an alarm;
+- false-alarm rate: of the successful episodes, the fraction with an alarm (the ROC's x axis);
+- lead: steps from the first alarm to the end of a failed episode (how early the warning is).
+
+Alarms after a success cannot happen (the episode ends there), so an alarm always precedes the
+outcome it is scored against.
+"""
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..tasks.closed_loop import make_env, run_episode
+from ..tasks.constants import EPISODE_STEPS
+from ..tasks.recording import Recording
+from .analysis import load_viper
+from .monitor import StabilityMonitor
+from .suite import perturbation
+
+PATIENCES = (2, 3, 5, 8)
+THRESHOLDS = (1.0, 1.5, 2.0, 3.0, 5.0)
+BASELINE = 20  # re-plans whose median V_N is the episode's baseline
+
+
+def record_episodes(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], step: int, results: Path,
+                    max_steps: int = EPISODE_STEPS, note: str = "", log=print) -> Path:
+    """Run `checkpoint` with the monitor on for every (kind, seed) not yet in `results` (JSONL);
+    kind "none" is an unperturbed episode."""
+    done = set()
+    if results.is_file():
+        done = {(r["kind"], r["seed"]) for r in map(json.loads, results.read_text().splitlines())}
+    policy, pre, post = load_viper(checkpoint)
+    monitor = StabilityMonitor(policy.config, patience=1)
+    policy.monitor = monitor
+    env = make_env(task, policy.config.input_features, Recording.read(dataset))
+    results.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        for kind in kinds:
+            for seed in seeds:
+                if (kind, seed) in done:
+                    continue
+                p = None if kind == "none" else perturbation(kind, step)
+                plan_steps = []
+
+                def on_action(t, batch, action, _seen=[None]):  # noqa: B006  (re-plan steps: new plans only)
+                    if policy.last_plan is not _seen[0]:
+                        _seen[0] = policy.last_plan
+                        plan_steps.append(t)
+
+                ep = run_episode(policy, pre, post, env, seed, max_steps,
+                                 perturb=(lambda t, e: p.apply(e) if p and t == p.step else False),
+                                 override=(lambda t, a: p.override(t, a) if p else a), on_action=on_action)
+                values = [float(v[0]) for v in monitor.values]
+                row = {"task": task, "kind": kind, "seed": seed, "perturb_step": None if p is None else step,
+                       "success": ep.success, "steps": ep.steps, "plan_steps": plan_steps[-len(values):] if values else [],
+                       "v_n": [round(v, 5) for v in values], "checkpoint": str(checkpoint), "note": note}
+                with open(results, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+                log(f"{kind} seed {seed}: success={ep.success} steps={ep.steps} replans scored={len(values)}")
+    finally:
+        env.close()
+    return results
+
+
+def first_alarm(v: np.ndarray, patience: int, tau: float, baseline: int = BASELINE) -> int | None:
+    """Index of the first re-plan at which the rule (patience, tau) fires, or None."""
+    if len(v) <= patience:
+        return None
+    base = float(np.median(v[:baseline])) if len(v) else 0.0
+    rising = 0
+    for i in range(1, len(v)):
+        rising = rising + 1 if v[i] > v[i - 1] else 0
+        if rising >= patience and v[i] > tau * base:
+            return i
+    return None
+
+
+@dataclass
+class RuleScore:
+    patience: int
+    tau: float
+    precision: float | None
+    recall: float | None
+    false_alarm_rate: float | None
+    median_lead_steps: float | None
+    alarms: int
+    failures: int
+    successes: int
+
+
+def score(rows: list[dict], patience: int, tau: float) -> RuleScore:
+    tp = fp = 0
+    leads = []
+    failures = sum(not r["success"] for r in rows)
+    for r in rows:
+        i = first_alarm(np.asarray(r["v_n"]), patience, tau)
+        if i is None:
+            continue
+        if r["success"]:
+            fp += 1
+        else:
+            tp += 1
+            leads.append(r["steps"] - r["plan_steps"][i])
+    successes = len(rows) - failures
+    return RuleScore(patience, tau, tp / (tp + fp) if tp + fp else None, tp / failures if failures else None,
+                     fp / successes if successes else None, float(np.median(leads)) if leads else None,
+                     tp + fp, failures, successes)
+
+
+def write_report(results: Path, dest: Path, command: str = "", machine: str = "") -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in results.read_text().splitlines()]
+    scores = [score(rows, p, t) for p in PATIENCES for t in THRESHOLDS]
+    dest.mkdir(parents=True, exist_ok=True)
+    fmt = lambda x, s=".2f": "-" if x is None else format(x, s)  # noqa: E731
+    kinds = sorted({r["kind"] for r in rows})
+    lines = [f"# Runtime monitor as a failure predictor\n\nCommand: `{command}`\n\nMachine: {machine}\n\n",
+             f"{len(rows)} episodes ({', '.join(f'{k}: {sum(r['kind'] == k for r in rows)}' for k in kinds)}), "
+             f"{sum(not r['success'] for r in rows)} failures. Rule: alarm at the first re-plan where the monitor's "
+             f"V_N grew over `patience` re-plans and exceeds tau x its median over the first {BASELINE} re-plans.\n\n",
+             "| patience | tau | alarms | precision | recall | false-alarm rate | median lead (steps) |\n"
+             "|---|---|---|---|---|---|---|\n"]
+    for s in scores:
+        lines.append(f"| {s.patience} | {s.tau} | {s.alarms} | {fmt(s.precision)} | {fmt(s.recall)} "
+                     f"| {fmt(s.false_alarm_rate)} | {fmt(s.median_lead_steps, '.0f')} |\n")
+    lines.append("\n![ROC](monitor_roc.png)\n")
+    fig, ax = plt.subplots(figsize=(4.5, 4))
+    for p in PATIENCES:
+        pts = [(s.false_alarm_rate, s.recall) for s in scores if s.patience == p and s.recall is not None
+               and s.false_alarm_rate is not None]
+        if pts:
+            ax.plot(*zip(*sorted(pts), strict=True), marker="o", label=f"patience {p}")
+    ax.plot([0, 1], [0, 1], color="grey", ls=":", lw=1, label="chance")
+    ax.set_xlabel("false-alarm rate (successful episodes with an alarm)")
+    ax.set_ylabel("recall (failed episodes with an alarm)")
+    ax.set_xlim(-0.02, 1.02)
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(dest / "monitor_roc.png", dpi=110)
+    plt.close(fig)
+    (dest / "README.md").write_text("".join(lines))
+    (dest / "scores.json").write_text(json.dumps([s.__dict__ for s in scores], indent=1))
+    return [dest / "README.md", dest / "scores.json", dest / "monitor_roc.png"]

@@ -41,7 +41,7 @@ def test_grids_cover_the_issue_and_share_cells_once():
 
 
 def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path, capsys):
-    assert main(["run", "--grid", "all", "--dry-run", "--out", str(tmp_path)]) == 0
+    assert main(["run", "--grid", "all", "--dry-run", "--out", str(tmp_path), "--results", str(tmp_path / "results.jsonl")]) == 0
     out = capsys.readouterr().out
     assert f"{len(grid('all'))} cells, 0 done; estimated" in out and "TransferCube-v0/camera/act/seed0" in out
     assert not (tmp_path / "results.jsonl").exists()

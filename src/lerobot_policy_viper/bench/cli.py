@@ -70,9 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     rep = sub.add_parser("report", help="tables and plots from the results file")
     rep.add_argument("--dest", type=Path, default=Path("benchmarks/results/bench"))
     for p in (r, t, rep):
-        p.add_argument("--out", type=Path, default=Path("outputs/bench"))
+        p.add_argument("--out", type=Path, default=Path("outputs/bench"), help="data, checkpoints, eval logs")
+        p.add_argument("--results", type=Path, default=Path("benchmarks/results/bench/results.jsonl"),
+                       help="finished cells (JSONL, one line per cell): committed, so a run resumes from a fresh "
+                            "clone without re-running finished cells")
     args = ap.parse_args(argv)
-    results = args.out / "results.jsonl"
+    results = args.results
     try:
         if args.command == "run":
             cells = [c for c in grid(args.grid, args.seeds) if args.only is None or args.only in c.key]
@@ -81,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.dry_run:
                 return 0
             args.out.mkdir(parents=True, exist_ok=True)
+            results.parent.mkdir(parents=True, exist_ok=True)
             for cell in cells:
                 if cell.key in done:
                     continue

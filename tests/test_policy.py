@@ -493,3 +493,20 @@ def test_observation_steps_must_go_forward():
         policy.predict_action_chunk(observation(policy.config, g), step=4)
     policy.reset()
     policy.predict_action_chunk(observation(policy.config, g), step=4)
+
+
+@pytest.mark.parametrize("mu", [2, 3, 4])
+def test_frames_no_plan_reads_are_not_encoded_and_plans_are_unchanged(mu):
+    """Between re-plans (mu > 1) the backbone runs only on frames a later plan reads. Plans are
+    exactly those of encoding every frame."""
+    g = torch.Generator().manual_seed(7)
+    lazy, eager = make_policy(n_action_steps=mu).eval(), make_policy(n_action_steps=mu).eval()
+    eager._read_by_a_later_plan = lambda queued: True
+    calls = []
+    lazy.model.backbone.register_forward_hook(lambda *a: calls.append(1))
+    for t in range(20):
+        obs = observation(lazy.config, g)
+        torch.testing.assert_close(lazy.select_action(obs), eager.select_action(obs), rtol=0, atol=0, msg=f"step {t}")
+    # stride 3, offsets (-6, -3, 0): mu = 2 reads every frame; mu = 3 only the 7 plan steps' own;
+    # mu = 4 all but the frame 3 steps before each re-plan (5 of 20 skipped)
+    assert len(calls) == {2: 20, 3: 7, 4: 15}[mu]

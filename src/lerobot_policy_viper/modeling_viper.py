@@ -369,24 +369,40 @@ class ViperPolicy(PreTrainedPolicy):
         return list(self.config.image_features) if self.config.uses_images else [OBS_ENV_STATE]
 
     @torch.no_grad()
-    def observe(self, batch: dict[str, Tensor], step: int | None = None) -> int:
+    def observe(self, batch: dict[str, Tensor], step: int | None = None, encode: bool = True) -> int:
         """Place one observation (normalised, batched) in the histories at control step `step`
         (default: the step after the last one observed; 0 for the first). Runs the backbone on
-        the new frame only. Returns the step."""
+        the new frame only; `encode=False` skips it for a frame no plan will read (a plan that
+        reads it raises). Returns the step."""
         self.eval()
         check_observation(batch, self.config)
         if step is None:
             step = 0 if self._state_history.last_step is None else self._state_history.last_step + 1
         self._state_history.put(step, batch[OBS_STATE])
         for key, history in self._extero_histories.items():
-            history.put(step, grid_tokens(self.model.encode_images(batch[key])) if self.config.uses_images else batch[key])
+            if not self.config.uses_images:
+                history.put(step, batch[key])
+            else:
+                history.put(step, grid_tokens(self.model.encode_images(batch[key])) if encode else None)
         return step
+
+    def _read_by_a_later_plan(self, queued: int) -> bool:
+        """Whether the camera frame of this step is read by a later plan when `queued` actions
+        remain: the next plan comes `queued` steps later, then every mu steps, and reads the
+        frames at its offsets o <= 0, so this frame is read iff -o - queued is a multiple of mu
+        for some o. At mu = 1 always; at mu = 10 with the paper's stride 10, never between
+        re-plans (the plans' own frames are the ones read)."""
+        mu = self.config.n_action_steps
+        return any(-o - queued >= 0 and (-o - queued) % mu == 0 for o in self.config.image_history_offsets)
 
     def _history_inputs(self, step: int) -> tuple[Tensor, Tensor]:
         """(state_history (B, H, S), extero (B, F, P, C) or (B, F, E)) for a plan at `step`."""
         state_history = torch.stack(self._state_history.window(step, range(1 - self.config.proprio_history, 1)), 1)
         offsets = self.config.image_history_offsets
-        per_key = [torch.stack(h.window(step, offsets), dim=1) for h in self._extero_histories.values()]
+        windows = [h.window(step, offsets) for h in self._extero_histories.values()]
+        if any(v is None for w in windows for v in w):
+            raise RuntimeError(f"A plan at step {step} reads a camera frame that was not encoded (observe(encode=False)).")
+        per_key = [torch.stack(w, dim=1) for w in windows]
         return state_history, torch.cat(per_key, dim=-2) if self.config.uses_images else per_key[0]
 
     @torch.no_grad()
@@ -415,8 +431,8 @@ class ViperPolicy(PreTrainedPolicy):
         self.eval()
         if self.temporal_ensembler is not None:
             return self.temporal_ensembler.update(self.predict_action_chunk(batch))
-        if self._action_queue:
-            self.observe(batch)  # keep the histories current between re-plans
+        if self._action_queue:  # keep the histories current between re-plans
+            self.observe(batch, encode=not self.config.uses_images or self._read_by_a_later_plan(len(self._action_queue)))
         else:
             actions = self.predict_action_chunk(batch)[:, : self.config.n_action_steps]
             self._action_queue.extend(actions.transpose(0, 1))

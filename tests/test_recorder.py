@@ -111,7 +111,10 @@ def test_interrupted_run_leaves_nothing_and_says_how_to_restart(tmp_path):
     root = tmp_path / "ds"
     proc = subprocess.Popen([VIPER_RECORD, "--task", "TransferCube-v0", "--episodes", "20", "--root", str(root),
                              "--image-size", "48x64"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=SUBPROCESS_ENV)
+                            env=SUBPROCESS_ENV,
+                            # a shell's background job ignores SIGINT, and a child inherits that: give it
+                            # Ctrl-C's default so the test means the same however pytest was started
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     staging = tmp_path / ".ds.partial"
     deadline = time.time() + 120
     while not (staging / "meta").exists() and time.time() < deadline:

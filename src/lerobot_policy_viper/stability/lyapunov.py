@@ -72,6 +72,7 @@ class Perturbed:
     """V_N after one perturbation applied at re-plan index `at` (segment up to the next one)."""
 
     at: int
+    peak: int  # re-plan index of the peak
     v_before: float
     v_peak: float  # max of V_N over the `window` re-plans after the perturbation
     v_min_after: float  # min of V_N from the peak to the end of the segment
@@ -95,6 +96,6 @@ def perturbation_summary(v: np.ndarray, at: int, end: int, band: float, window: 
     drops = np.diff(after) < 0
     monotone = int(np.argmin(drops)) if not drops.all() else len(drops)
     inside = np.nonzero(after <= (1 + band) * v_before)[0]
-    return Perturbed(at=at, v_before=v_before, v_peak=float(v[peak]), v_min_after=float(after.min()),
+    return Perturbed(at=at, peak=peak, v_before=v_before, v_peak=float(v[peak]), v_min_after=float(after.min()),
                      decrease=float(v[peak] - after.min()), monotone_steps=monotone,
                      reentry_steps=int(peak - at + inside[0]) if inside.size else None)

@@ -79,7 +79,7 @@ def case_row(report: dict, case: Case, step: int, band: float) -> dict:
                     "v_nominal": np.where(np.isnan(nominal[keep]), None, nominal[keep].round(5)).tolist()}
     if pert["at"] is None:  # success before the perturbation: nothing to measure
         return row | {"applied": False}
-    at, peak = pert["at"], pert["at"] + int(np.argmax(v[pert["at"]:pert["at"] + 40]))
+    at, peak = pert["at"], pert["peak"]
     reentry = pert["reentry_steps"]
     end = min(len(v), at + reentry + 1) if reentry is not None else len(v)
     falling = {str(a): (float(decrease_holds(v[peak:end], l0[peak:end], a).mean()) if end - peak > 1 else None)

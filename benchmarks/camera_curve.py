@@ -43,7 +43,7 @@ MARKS_MIN = (10, 20, 30, 45, 60)
 POLICIES = {
     "viper": {
         "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}"],
-        "s_per_step": 2.5,
+        "s_per_step": 2.4,
     },
     "act": {
         "flags": ["--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false",
@@ -140,12 +140,15 @@ def _note_checkpoints(run: Path, times: dict, offset: float, start: float, times
 def evaluate(args) -> None:
     """lerobot-eval of the checkpoints nearest each mark, appended to results.jsonl."""
     results = args.out / "results.jsonl"
-    done = {(r["policy"], r["step"]) for r in map(json.loads, results.read_text().splitlines())} if results.is_file() else set()
+    done = ({(r["policy"], r.get("run", 1), r["step"]) for r in map(json.loads, results.read_text().splitlines())}
+            if results.is_file() else set())
     times = json.loads((args.out / "train" / f"{args.policy}_checkpoint_times.json").read_text())
     steps = sorted(map(int, times))
-    for mark in MARKS_MIN:
-        step = min(steps, key=lambda s: abs(times[str(s)] / 60 - mark))
-        if (args.policy, step) in done:
+    for mark in args.marks:
+        # The checkpoint nearest the mark, never more than a minute past it (a budget is a budget).
+        within = [s for s in steps if times[str(s)] <= 60 * (mark + 1)] or steps[:1]
+        step = min(within, key=lambda s: abs(times[str(s)] / 60 - mark))
+        if (args.policy, args.run, step) in done:
             continue
         ckpt = args.out / "train" / args.policy / "checkpoints" / f"{step:06d}" / "pretrained_model"
         out = args.out / "eval" / f"{args.policy}_{step:06d}"
@@ -162,7 +165,7 @@ def evaluate(args) -> None:
         agg = info["overall"]
         n = agg["n_episodes"]
         k = round(agg["pc_success"] * n / 100)
-        row = {"policy": args.policy, "step": step, "mark_min": mark, "train_min": round(times[str(step)] / 60, 2),
+        row = {"policy": args.policy, "run": args.run, "step": step, "mark_min": mark, "train_min": round(times[str(step)] / 60, 2),
                "success_pct": round(100 * k / n, 1), "successes": k, "episodes": n, "wilson95_pct": wilson(k, n),
                "avg_max_reward": agg.get("avg_max_reward"), "eval_seed": EVAL_SEED,
                "eval_wall_s": round(time.perf_counter() - start), "note": args.note}
@@ -183,15 +186,18 @@ def report(args) -> None:
                "machine": f"{platform.machine()} {os.cpu_count()}-core CPU, no GPU", "policies": {}}
     fig, ax = plt.subplots(figsize=(6, 4))
     for policy in POLICIES:
-        pts = sorted((r for r in rows if r["policy"] == policy), key=lambda r: r["train_min"])
-        if not pts:
-            continue
-        command = " ".join(train_command(args, policy)).replace(f"{ROOT}/", "")
-        summary["policies"][policy] = {"command": command, "points": pts}
-        x = [r["train_min"] for r in pts]
-        y = [r["success_pct"] for r in pts]
-        err = [[r["success_pct"] - r["wilson95_pct"][0] for r in pts], [r["wilson95_pct"][1] - r["success_pct"] for r in pts]]
-        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=policy)
+        runs = sorted({r.get("run", 1) for r in rows if r["policy"] == policy})
+        for run in runs:
+            pts = sorted((r for r in rows if r["policy"] == policy and r.get("run", 1) == run), key=lambda r: r["train_min"])
+            latest = run == runs[-1]
+            entry = summary["policies"].setdefault(policy, {"command": " ".join(train_command(args, policy)).replace(f"{ROOT}/", "")})
+            entry["points" if latest else f"points_run{run}"] = pts
+            x = [r["train_min"] for r in pts]
+            y = [r["success_pct"] for r in pts]
+            err = [[r["success_pct"] - r["wilson95_pct"][0] for r in pts], [r["wilson95_pct"][1] - r["success_pct"] for r in pts]]
+            label = policy if len(runs) == 1 else f"{policy} run {run}" + ("" if latest else " (earlier)")
+            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label, alpha=1.0 if latest else 0.45,
+                        linestyle="-" if latest else "--")
     ax.set_xlabel("training wall-clock (min, 2-core CPU)")
     ax.set_ylabel(f"success % ({args.episodes} held-out seeds, Wilson 95%)")
     ax.set_ylim(-2, 102)
@@ -216,6 +222,9 @@ def main() -> None:
     ap.add_argument("--s-per-step", type=float, default=None, help="measured s per step (default: per policy)")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--eval-batch", type=int, default=10)
+    ap.add_argument("--run", type=int, default=1, help="which training run of the policy `eval` rows belong to")
+    ap.add_argument("--marks", type=float, nargs="+", default=MARKS_MIN,
+                    help="training minutes whose nearest checkpoints `eval` evaluates, in this order")
     ap.add_argument("--note", default="nothing else running")
     args = ap.parse_args()
     if args.stage in ("record", "all"):

@@ -402,6 +402,7 @@ def test_nan_in_state_names_the_key():
     ("overrides", "message"),
     [
         ({"horizon": 0}, "horizon.*0"),
+        ({"image_token_pool": 0}, "image_token_pool.*0"),
         ({"n_action_steps": 9}, "n_action_steps.*9"),
         ({"proprio_history": 5}, "proprio_history.*5"),
         ({"image_target_steps": (4, 9)}, r"image_target_steps.*\(4, 9\)"),
@@ -457,6 +458,41 @@ def test_cameras_of_different_sizes_get_their_own_token_grids():
     g = torch.Generator().manual_seed(0)
     action = policy.select_action(observation(cfg, g, batch_size=1))
     assert action.shape == (1, cfg.action_feature.shape[0]) and torch.isfinite(action).all()
+
+
+def test_pooled_image_tokens_shrink_the_grid_and_keep_one_path():
+    """image_token_pool=2: the 3x4 and 3x3 layer4 maps become 2x2 and 2x2 token grids (ceil mode),
+    history tokens and image-prediction targets alike, the pooled features are the layer4 map's
+    2x2 means, and the cached inference path equals recomputation from the frames."""
+    cams = {IMG: (3, 96, 128), WRIST: (3, 72, 96)}
+    policy = make_policy(cameras=cams, image_token_pool=2)
+    cfg = policy.config
+    assert policy.model.camera_grids == [(2, 2), (2, 2)] and policy.model.spatial_pos.shape[0] == 8
+    batch = random_training_batch(cfg)
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    _, extero, ref, _ = policy.training_inputs(batch)
+    assert extero.shape[2] == 8 and ref["extero"].shape[2] == 8
+    policy.eval()
+    with torch.no_grad():
+        frame = batch[IMG][:1, 0]
+        layer4 = policy.model.encode_images(frame)  # (1, C, 3, 4)
+        pooled = policy.model.frame_features(frame)  # (1, 4, C)
+    torch.testing.assert_close(pooled[0, 0], layer4[0, :, :2, :2].mean((-1, -2)))
+    torch.testing.assert_close(pooled[0, 3], layer4[0, :, 2:, 2:].mean((-1, -2)))  # the clipped corner window
+    g = torch.Generator().manual_seed(3)
+    observations = [observation(cfg, g, batch_size=1) for _ in range(7)]
+    policy.reset()
+    for obs in observations[:-1]:
+        policy.select_action(obs)
+    cached = policy.predict_action_chunk(observations[-1])
+    t = len(observations) - 1
+    clamp = lambda i: observations[max(0, i)]  # noqa: E731
+    states = torch.stack([clamp(t - j)[OBS_STATE] for j in reversed(range(cfg.proprio_history))], 1)
+    frames = [torch.stack([clamp(t + o)[k] for o in cfg.image_history_offsets], 1) for k in cams]
+    with torch.no_grad():
+        scratch = policy.model(states, policy.model.camera_features(frames))["action"]
+    torch.testing.assert_close(cached, scratch)
 
 
 def test_camera_with_wrong_channel_count_is_refused_naming_it():

@@ -67,6 +67,11 @@ class ViperConfig(PreTrainedConfig):
             BatchNorm batch is batch x history frames (80 images at batch 16), not a small one.
             "frozen_batch_norm" without pretrained weights is refused (every layer would be the
             identity); "group_norm" with them too (it would discard the ImageNet statistics).
+        image_token_pool: average-pool each camera's layer4 map with this kernel and stride (ceil
+            mode) before it becomes tokens and image-prediction targets. 1 (default, the paper):
+            one token per layer4 cell (300 per 480x640 frame); 2 divides the image tokens by about
+            4, and with them the transformer's cost at high resolution (issue 13: a documented,
+            ablated deviation, never the paper preset's default).
         dim_model: transformer width.
         n_heads: attention heads.
         dim_feedforward: MLP hidden size.
@@ -132,6 +137,7 @@ class ViperConfig(PreTrainedConfig):
     pretrained_backbone_weights: str | None = None
     freeze_backbone_stem: bool | None = None
     backbone_norm: str | None = None
+    image_token_pool: int = 1
 
     # Transformer.
     dim_model: int = 512
@@ -175,7 +181,7 @@ class ViperConfig(PreTrainedConfig):
             self.state_segments = tuple(self.state_segments)
         for name in ("horizon", "n_action_steps", "proprio_history", "image_history_frames",
                      "image_history_stride", "dim_model", "n_heads", "dim_feedforward", "n_layers",
-                     "joint_embed_dim"):
+                     "joint_embed_dim", "image_token_pool"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")

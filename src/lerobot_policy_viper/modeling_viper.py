@@ -161,16 +161,27 @@ class ViperModel(nn.Module):
         maps = backbone(images.flatten(0, -4))
         return maps.unflatten(0, lead)
 
+    def frame_features(self, images: Tensor, target: bool = False) -> Tensor:
+        """(..., 3, h, w) normalised images of one camera -> (..., P_c, C) grid features, the
+        layer4 map average-pooled by `image_token_pool` (1: unchanged), row-major positions."""
+        maps = self.encode_images(images, target)
+        k = self.config.image_token_pool
+        if k > 1:
+            lead = maps.shape[:-3]
+            maps = F.avg_pool2d(maps.flatten(0, -4), k, ceil_mode=True).unflatten(0, lead)
+        return grid_tokens(maps)
+
     def camera_features(self, frames: list[Tensor], target: bool = False) -> Tensor:
         """Per-camera frames [(..., 3, h_c, w_c)] -> features (..., P, C) with the positions of
         every camera's grid concatenated, camera by camera (P = sum_c h'_c * w'_c)."""
-        return torch.cat([grid_tokens(self.encode_images(f, target)) for f in frames], dim=-2)
+        return torch.cat([self.frame_features(f, target) for f in frames], dim=-2)
 
-    @staticmethod
-    def backbone_grid(image_hw) -> tuple[int, int]:
-        """Layer4 grid (h', w') of a ResNet for an (h, w) image (stride 32, rounded up)."""
-        h, w = image_hw
-        return -(-h // 32), -(-w // 32)
+    def backbone_grid(self, image_hw) -> tuple[int, int]:
+        """Token grid (h', w') of an (h, w) image: the ResNet's layer4 grid (stride 32, rounded
+        up), pooled by `image_token_pool` (rounded up, as avg_pool2d's ceil mode)."""
+        k = self.config.image_token_pool
+        h, w = (-(-(-(-n // 32)) // k) for n in image_hw)
+        return h, w
 
     @torch.no_grad()
     def update_target_encoder(self) -> None:
@@ -383,7 +394,7 @@ class ViperPolicy(PreTrainedPolicy):
             if not self.config.uses_images:
                 history.put(step, batch[key])
             else:
-                history.put(step, grid_tokens(self.model.encode_images(batch[key])) if encode else None)
+                history.put(step, self.model.frame_features(batch[key]) if encode else None)
         return step
 
     def _read_by_a_later_plan(self, queued: int) -> bool:

@@ -1,0 +1,286 @@
+"""Where a train step and an inference step spend their time, per stage: Viper against LeRobot's
+ACT on the same image size, batch and machine, in one run.
+
+Train-step stages: data (a batch of the preset's windows from a LeRobotDataset through a
+DataLoader with num_workers=0, with the plugin's window cache and with LeRobot 0.6.1's own
+reader), backbone forward on the history frames, backbone forward on the target frames (Viper's
+no-grad eq. 5 references), transformer forward (Viper's self-attention stack; ACT's encoder,
+decoder and VAE encoder), the rest of the forward (tokenisers, heads, loss), backward, optimizer
+step. Inference stages (one `select_action` per control step at mu = 1, ACT one query per step):
+backbone, transformer, rest. Each variant (`--variants`) is measured for both policies:
+"fp32" as shipped, "channels_last" (the backbone's convolutions in NHWC), "bf16" (autocast, what
+`--policy.use_amp=true` gives in lerobot-train and lerobot-eval), "compile" (`torch.compile` of
+the whole model, in place; stages are not split there, hooks would break its graphs),
+"frozen_stem" (Viper only: the pretrained configuration's backbone, conv1 + layer1 frozen and
+FrozenBatchNorm2d, random weights since nothing is downloaded; ACT always uses FrozenBatchNorm2d).
+Usage:
+
+    .venv/bin/python benchmarks/profile_policy.py [--presets state camera paper] [--variants fp32 bf16] \\
+        [--out benchmarks/results/profile.json]
+"""
+
+import argparse
+import contextlib
+import json
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.act.configuration_act import ACTConfig
+from lerobot.policies.act.modeling_act import ACTPolicy
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from torch.utils.flop_counter import FlopCounterMode
+
+from lerobot_policy_viper import window_cache
+from lerobot_policy_viper.compat_lerobot import resolve_delta_timestamps
+from lerobot_policy_viper.configuration_viper import ViperConfig
+from lerobot_policy_viper.modeling_viper import ViperPolicy
+from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_policy import train_batch  # noqa: E402
+
+SMALL = {"dim_model": 256, "n_heads": 8, "dim_feedforward": 1024, "n_layers": 4, "joint_embed_dim": 32}
+SMALL_ACT = {"dim_model": 256, "n_heads": 8, "dim_feedforward": 1024, "n_encoder_layers": 4, "n_decoder_layers": 1}
+# name -> (image (h, w) or None for the state track, batch, Viper overrides, ACT overrides); the CPU presets
+# are configs/viper_cpu_state.json / viper_cpu_pixels.json and the ACT configs the benchmarks train beside them.
+PRESETS = {
+    "state": (None, 32, SMALL, SMALL_ACT),
+    "camera": ((96, 128), 16, SMALL, SMALL_ACT),
+    "paper": ((480, 640), 2, {}, {}),
+}
+VARIANTS = ("fp32", "channels_last", "bf16", "compile", "frozen_stem")
+ENV_DIM = 7
+
+
+def features(image):
+    inputs = {OBS_STATE: PolicyFeature(FeatureType.STATE, (14,))}
+    if image is None:
+        inputs[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (ENV_DIM,))
+    else:
+        inputs[TOP_CAMERA] = PolicyFeature(FeatureType.VISUAL, (3, *image))
+    return inputs, {ACTION: PolicyFeature(FeatureType.ACTION, (14,))}
+
+
+def make(kind, image, overrides, variant="fp32"):
+    inputs, outputs = features(image)
+    if kind == "viper":
+        cfg = ViperConfig(input_features=inputs, output_features=outputs, device="cpu", **overrides)
+        if variant == "frozen_stem":  # what pretrained weights select (refused without them: set after validation)
+            cfg.freeze_backbone_stem, cfg.backbone_norm = True, "frozen_batch_norm"
+        return ViperPolicy(cfg)
+    return ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device="cpu",
+                               pretrained_backbone_weights=None, **overrides))
+
+
+# --------------------------------------------------------------------------- stage timing
+class Stages:
+    """Forward hooks that add each module call's wall-clock time to a named stage."""
+
+    def __init__(self):
+        self.seconds = defaultdict(float)
+        self._start = {}
+
+    def watch(self, module, name):
+        def pre(m, args):
+            self._start[id(m)] = time.perf_counter()
+
+        def post(m, args, out):
+            stage = name() if callable(name) else name
+            self.seconds[stage] += time.perf_counter() - self._start.pop(id(m))
+
+        module.register_forward_pre_hook(pre)
+        module.register_forward_hook(post)
+
+    def take(self) -> dict:
+        out, self.seconds = dict(self.seconds), defaultdict(float)
+        return out
+
+
+def watch_policy(policy, stages: Stages) -> None:
+    if isinstance(policy, ViperPolicy):
+        m = policy.model
+        if m.config.uses_images:
+            stages.watch(m.backbone, lambda: "backbone_history" if torch.is_grad_enabled() else "backbone_targets")
+        for layer in m.layers:
+            stages.watch(layer, "transformer")
+    else:
+        m = policy.model
+        if m.config.image_features:
+            stages.watch(m.backbone, "backbone_history")
+        for part in ("encoder", "decoder", "vae_encoder"):
+            if getattr(m, part, None) is not None:
+                stages.watch(getattr(m, part), "transformer")
+
+
+def precision(variant):
+    return torch.autocast("cpu", dtype=torch.bfloat16) if variant == "bf16" else contextlib.nullcontext()
+
+
+def apply_variant(policy, variant, stages):
+    """channels_last: the backbone's weights in NHWC (its convolutions then run NHWC); compile:
+    torch.compile of the model in place (state-dict keys unchanged)."""
+    if variant == "channels_last":
+        policy.model.backbone.to(memory_format=torch.channels_last)
+    if variant == "compile":
+        policy.model.compile()
+    else:
+        watch_policy(policy, stages)
+
+
+def train_gflops(policy, batch) -> float:
+    """Floating-point operations of one forward + backward (torch's FlopCounterMode: matmuls,
+    convolutions and attention), in GFLOP."""
+    policy.train()
+    with FlopCounterMode(display=False) as counter:
+        loss, _ = policy.forward(batch)
+        loss.backward()
+    policy.zero_grad(set_to_none=True)
+    return round(counter.get_total_flops() / 1e9, 1)
+
+
+def profile_train(policy, batch, variant, repeats, stages):
+    policy.train()
+    opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-5)
+    rows = []
+    for i in range(repeats + 1):
+        stages.take()
+        t0 = time.perf_counter()
+        with precision(variant):
+            loss, _ = policy.forward(batch)
+        t1 = time.perf_counter()
+        opt.zero_grad()
+        loss.backward()
+        t2 = time.perf_counter()
+        opt.step()
+        t3 = time.perf_counter()
+        row = stages.take()
+        row["forward_rest"] = (t1 - t0) - sum(row.values())
+        row.update(backward=t2 - t1, optimizer=t3 - t2, step=t3 - t0)
+        if i:  # the first step is warm-up
+            rows.append(row)
+    return {k: round(statistics.median(r.get(k, 0.0) for r in rows), 4) for k in rows[0]}
+
+
+@torch.no_grad()
+def profile_inference(policy, image, variant, steps, stages):
+    """Median seconds per select_action, per stage (ACT: one query per step)."""
+    policy.eval()
+    if isinstance(policy, ACTPolicy):
+        policy.config.n_action_steps = 1
+    policy.reset()
+    g = torch.Generator().manual_seed(1)
+    rows = []
+    for i in range(steps + 1):
+        obs = {OBS_STATE: torch.randn(1, 14, generator=g)}
+        if image is None:
+            obs[OBS_ENV_STATE] = torch.randn(1, ENV_DIM, generator=g)
+        else:
+            obs[TOP_CAMERA] = torch.rand(1, 3, *image, generator=g)
+        stages.take()
+        t0 = time.perf_counter()
+        with precision(variant):
+            policy.select_action(obs)
+        total = time.perf_counter() - t0
+        row = {("backbone" if k.startswith("backbone") else k): v for k, v in stages.take().items()}
+        row.update(rest=total - sum(row.values()), action=total)
+        if i:
+            rows.append(row)
+    return {k: round(1000 * statistics.median(r.get(k, 0.0) for r in rows), 2) for k in rows[0]}
+
+
+# --------------------------------------------------------------------------- data stage
+def data_seconds_per_batch(root, policy, batch_size, n_batches):
+    """Seconds per batch of the policy's windows, num_workers=0, cache on and off."""
+    out = {}
+    for name, cache in (("window_cache", True), ("lerobot_0.6.1_reader", False)):
+        (window_cache.install if cache else window_cache.uninstall)()
+        meta = LeRobotDataset(repo_id="local/synthetic", root=root).meta
+        ds = LeRobotDataset(repo_id="local/synthetic", root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+        sampler = torch.utils.data.RandomSampler(ds, num_samples=batch_size * (n_batches + 1),
+                                                 generator=torch.Generator().manual_seed(0))
+        loader = iter(torch.utils.data.DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=0))
+        next(loader)  # warm-up (and the cache's one-off build)
+        t0 = time.perf_counter()
+        for _ in range(n_batches):
+            next(loader)
+        out[name] = round((time.perf_counter() - t0) / n_batches, 4)
+    window_cache.install()
+    return out
+
+
+def dataset_for(preset, image, tmp):
+    root = Path(tmp) / preset
+    # Episodes of the recorded tasks' length (400 steps); video storage as viper-record writes it.
+    length = 200 if image and image[0] > 200 else 400
+    make_synthetic_dataset(root, n_episodes=2 if image else 4, length=length, env_dim=None if image else ENV_DIM,
+                           image_size=image, use_videos=image is not None)
+    return root
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--train-repeats", type=int, default=3)
+    ap.add_argument("--infer-steps", type=int, default=20)
+    ap.add_argument("--data-batches", type=int, default=5)
+    ap.add_argument("--note", default="nothing else running")
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/profile.json"))
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for preset in args.presets:
+            image, batch_size, viper_kw, act_kw = PRESETS[preset]
+            root = dataset_for(preset, image, tmp)
+            for kind, kw in (("viper", viper_kw), ("act", act_kw)):
+                torch.manual_seed(0)
+                data = data_seconds_per_batch(root, make(kind, image, kw), batch_size, args.data_batches)
+                for variant in args.variants:
+                    if (image is None and variant in ("channels_last", "frozen_stem")) or (
+                            kind == "act" and variant == "frozen_stem"):
+                        continue
+                    torch.manual_seed(0)
+                    policy, stages = make(kind, image, kw, variant), Stages()
+                    apply_variant(policy, variant, stages)
+                    batch = train_batch(policy, batch_size, image or (1, 1))
+                    if image is None:
+                        batch = state_track_batch(policy, batch)
+                    row = {"preset": preset, "policy": kind, "variant": variant, "image": image, "batch": batch_size,
+                           "params_M": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
+                           "data_s_per_batch": data,
+                           "train_gflop": train_gflops(policy, batch) if variant == "fp32" else None,
+                           "train_s": profile_train(policy, batch, variant, args.train_repeats, stages),
+                           "inference_ms": profile_inference(policy, image, variant, args.infer_steps, stages)}
+                    print(json.dumps(row), flush=True)
+                    rows.append(row)
+    result = {"machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
+              "torch": torch.__version__, "note": args.note, "rows": rows}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
+    print(f"wrote {args.out}")
+
+
+def state_track_batch(policy, batch):
+    """The state-track batch: no camera, an environment-state window instead."""
+    batch = {k: v for k, v in batch.items() if not k.startswith(TOP_CAMERA)}
+    g = torch.Generator().manual_seed(2)
+    b = batch[OBS_STATE].shape[0]
+    if isinstance(policy, ViperPolicy):
+        t = len(policy.config.state_observation_delta_indices)
+        batch[OBS_ENV_STATE] = torch.randn(b, t, ENV_DIM, generator=g)
+        batch[f"{OBS_ENV_STATE}_is_pad"] = torch.zeros(b, t, dtype=torch.bool)
+    else:
+        batch[OBS_ENV_STATE] = torch.randn(b, ENV_DIM, generator=g)
+    return batch
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,138 @@
+"""Data windows at memory speed: in-memory columns behind LeRobot 0.6.1's window queries.
+
+LeRobot 0.6.1 reads every delta-timestamp window of a sample through the Arrow-backed
+`hf_dataset` (`DatasetReader._query_hf_dataset`: `hf_dataset[key][indices]`, one formatted row
+per index, then `torch.stack`), and reads the timestamps of video windows the same way, whole
+rows at a time (`_get_query_timestamps`). For a Viper state-preset sample (a 100-step state and
+environment-state window and 50 actions, a few kB) that costs milliseconds per sample and keeps a
+data-loader worker busy on a 2-core machine, for data that fits in memory thousands of times over.
+
+`install()` replaces those two methods, for the release series in `PATCHED_VERSIONS` only, by
+lookups into one torch tensor per numeric column, built on first use in each process from the
+same `hf_dataset` with LeRobot's own formatting, so every value is bit-identical to LeRobot's
+(`tests/test_window_cache.py` compares whole datasets). Image columns (PNG storage), video keys
+and columns larger than `MAX_COLUMN_BYTES` keep LeRobot's path. It applies to every policy trained
+in a process that imports the plugin (ACT and DP too, so comparisons share one data path). Set
+`LEROBOT_POLICY_VIPER_WINDOW_CACHE=0` to keep LeRobot's own reader.
+"""
+
+import functools
+import logging
+import os
+
+import torch
+from packaging.version import Version
+
+PATCHED_VERSIONS = ("0.6",)  # release series whose DatasetReader queries windows row by row
+MAX_COLUMN_BYTES = 2**30  # a column is cached only if it takes at most this much memory
+NUMERIC_DTYPES = ("float32", "float64", "int64", "int32", "int16", "int8", "uint8", "bool")
+ENV_SWITCH = "LEROBOT_POLICY_VIPER_WINDOW_CACHE"
+_MARK = "_viper_window_cache"
+
+
+class ColumnCache:
+    """Numeric columns of one `hf_dataset` as torch tensors (rows in `hf_dataset` order), built
+    lazily per key. `column(key)` is None for a key LeRobot's path must serve."""
+
+    def __init__(self, hf_dataset, features: dict):
+        self.hf_dataset = hf_dataset
+        self.features = features
+        self.columns: dict[str, torch.Tensor | None] = {}
+
+    def cacheable(self, key: str) -> bool:
+        ft = self.features.get(key)
+        if ft is None or ft["dtype"] not in NUMERIC_DTYPES:
+            return False
+        shape = ft.get("shape") or (1,)
+        itemsize = torch.empty((), dtype=getattr(torch, ft["dtype"])).element_size()
+        return len(self.hf_dataset) * itemsize * int(torch.tensor(shape).prod()) <= MAX_COLUMN_BYTES
+
+    def column(self, key: str) -> torch.Tensor | None:
+        if key not in self.columns:
+            # LeRobot's own formatting (hf_transform_to_torch) of every row, stacked once.
+            self.columns[key] = torch.stack(self.hf_dataset[key][:]) if self.cacheable(key) else None
+        return self.columns[key]
+
+
+def columns_of(reader) -> ColumnCache:
+    """The reader's column cache, rebuilt whenever its `hf_dataset` is replaced (e.g. a reload)."""
+    cache = getattr(reader, _MARK, None)
+    if cache is None or cache.hf_dataset is not reader.hf_dataset:
+        cache = ColumnCache(reader.hf_dataset, reader._meta.features)
+        setattr(reader, _MARK, cache)
+    return cache
+
+
+def _relative(reader, indices: list[int]) -> list[int]:
+    mapping = reader._absolute_to_relative_idx
+    return indices if mapping is None else [mapping[i] for i in indices]
+
+
+def query_hf_dataset(original, reader, query_indices: dict[str, list[int]]) -> dict:
+    """`DatasetReader._query_hf_dataset` with cached columns; other keys go to `original`."""
+    cache, result, rest = columns_of(reader), {}, {}
+    video_keys = set(reader._meta.video_keys)  # a property that rebuilds its list on every access
+    for key, indices in query_indices.items():
+        if key in video_keys:
+            continue
+        column = cache.column(key)
+        if column is None:
+            rest[key] = indices
+        else:
+            result[key] = column[_relative(reader, indices)]
+    if rest:
+        result.update(original(reader, rest))
+    return result
+
+
+def get_query_timestamps(original, reader, current_ts: float, query_indices: dict | None = None) -> dict:
+    """`DatasetReader._get_query_timestamps` reading the cached timestamp column."""
+    timestamps = columns_of(reader).column("timestamp")
+    if timestamps is None or query_indices is None:
+        return original(reader, current_ts, query_indices)
+    return {
+        key: timestamps[_relative(reader, query_indices[key])].tolist() if key in query_indices else [current_ts]
+        for key in reader._meta.video_keys
+    }
+
+
+def needs_patch(version: str) -> bool:
+    release = Version(version).release
+    return any(".".join(map(str, release[:2])) == series for series in PATCHED_VERSIONS)
+
+
+def _patched(replacement, current):
+    @functools.wraps(current)
+    def method(self, *args, **kwargs):
+        return replacement(current, self, *args, **kwargs)
+
+    method.original = current
+    setattr(method, _MARK, True)
+    return method
+
+
+def install(version: str | None = None) -> bool:
+    """Serve LeRobot's window queries from in-memory columns if its version needs it and
+    `LEROBOT_POLICY_VIPER_WINDOW_CACHE` is not "0"; True if active."""
+    import lerobot
+
+    if os.environ.get(ENV_SWITCH, "1") == "0" or not needs_patch(version or lerobot.__version__):
+        return False
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    for name, replacement in (("_query_hf_dataset", query_hf_dataset), ("_get_query_timestamps", get_query_timestamps)):
+        current = getattr(DatasetReader, name)
+        if not getattr(current, _MARK, False):
+            setattr(DatasetReader, name, _patched(replacement, current))
+    logging.debug("lerobot_policy_viper: in-memory window cache installed for LeRobot %s", lerobot.__version__)
+    return True
+
+
+def uninstall() -> None:
+    """Restore LeRobot's own methods (tests and benchmarks compare both paths)."""
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    for name in ("_query_hf_dataset", "_get_query_timestamps"):
+        current = getattr(DatasetReader, name)
+        if getattr(current, _MARK, False):
+            setattr(DatasetReader, name, current.original)

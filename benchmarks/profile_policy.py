@@ -261,11 +261,15 @@ def main():
                            "inference_ms": profile_inference(policy, image, variant, args.infer_steps, stages)}
                     print(json.dumps(row), flush=True)
                     rows.append(row)
+                    write(args, rows)  # row by row: an interrupted profile keeps what it measured
+    print(f"wrote {args.out}")
+
+
+def write(args, rows):
     result = {"machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
-              "torch": torch.__version__, "note": args.note, "rows": rows}
+              "torch": torch.__version__, "command": " ".join(sys.argv), "note": args.note, "rows": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
-    print(f"wrote {args.out}")
 
 
 def state_track_batch(policy, batch):

@@ -121,6 +121,22 @@ def test_image_targets_are_detached_and_in_token_order():
 
 
 # ------------------------------------------------------------------------------ inference
+@pytest.mark.parametrize("kind", ["image", "env"])
+def test_trains_and_acts_under_bf16_autocast(kind):
+    """`--policy.use_amp=true`: lerobot-train runs the forward and lerobot-eval select_action under
+    torch.autocast, bf16 on a CPU (the image targets once failed there: bf16 written into fp32)."""
+    policy = make_policy(**({} if kind == "image" else {"image": None, "env_dim": 7}))
+    batch = random_training_batch(policy.config)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss, _ = policy.forward(batch)
+    loss.backward()
+    assert torch.isfinite(loss)
+    policy.reset()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        action = policy.select_action(observation(policy.config, torch.Generator().manual_seed(0)))
+    assert torch.isfinite(action).all()
+
+
 def test_forward_and_select_action_leave_batch_untouched():
     policy = make_policy()
     batch = random_training_batch(policy.config)

@@ -487,7 +487,8 @@ class ViperPolicy(PreTrainedPolicy):
         target = frames[0].new_zeros(*real.shape, p, self.model.extero_channels)
         if real.any():
             feats = self.model.camera_features([f[real] for f in frames], target=True)  # (V, P, C)
-            target[real] = F.layer_norm(feats, feats.shape[-1:]) if self.config.normalize_image_targets else feats
+            feats = F.layer_norm(feats, feats.shape[-1:]) if self.config.normalize_image_targets else feats
+            target[real] = feats.to(target.dtype)  # bf16 under autocast (--policy.use_amp=true)
         return target
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:

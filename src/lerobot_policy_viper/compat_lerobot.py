@@ -44,9 +44,13 @@ def resolve_delta_timestamps(cfg, ds_meta, rename_map: dict[str, str] | None = N
     return delta_timestamps or None
 
 
+def in_series(version: str, series: tuple[str, ...]) -> bool:
+    """Whether `version` belongs to one of the release series ("0.6") in `series`."""
+    return ".".join(map(str, Version(version).release[:2])) in series
+
+
 def needs_patch(version: str) -> bool:
-    release = Version(version).release
-    return any(".".join(map(str, release[:2])) == series for series in PATCHED_VERSIONS)
+    return in_series(version, PATCHED_VERSIONS)
 
 
 def install(version: str | None = None) -> bool:
@@ -88,8 +92,7 @@ def register_async_policy(version: str | None = None) -> bool:
     `lerobot[async]` (grpcio)."""
     import lerobot
 
-    release = Version(version or lerobot.__version__).release
-    if ".".join(map(str, release[:2])) not in ASYNC_PATCHED_VERSIONS:
+    if not in_series(version or lerobot.__version__, ASYNC_PATCHED_VERSIONS):
         return False
     from lerobot.async_inference import constants
 

@@ -179,8 +179,7 @@ class ViperModel(nn.Module):
     def backbone_grid(self, image_hw) -> tuple[int, int]:
         """Token grid (h', w') of an (h, w) image: the ResNet's layer4 grid (stride 32, rounded
         up), pooled by `image_token_pool` (rounded up, as avg_pool2d's ceil mode)."""
-        k = self.config.image_token_pool
-        h, w = (-(-(-(-n // 32)) // k) for n in image_hw)
+        h, w = (ceil_div(ceil_div(n, 32), self.config.image_token_pool) for n in image_hw)
         return h, w
 
     @torch.no_grad()
@@ -257,6 +256,10 @@ class ViperModel(nn.Module):
             return extero_out[:, -m:]  # (B, M, D)
         per_frame = extero_out.unflatten(1, (self.n_frames, -1))  # (B, F, P, D)
         return per_frame[:, -m:]  # (B, M, P, D)
+
+
+def ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
 
 
 def grid_tokens(maps: Tensor) -> Tensor:

@@ -18,10 +18,12 @@ in a process that imports the plugin (ACT and DP too, so comparisons share one d
 
 import functools
 import logging
+import math
 import os
 
 import torch
-from packaging.version import Version
+
+from .compat_lerobot import in_series
 
 PATCHED_VERSIONS = ("0.6",)  # release series whose DatasetReader queries windows row by row
 MAX_COLUMN_BYTES = 2**30  # a column is cached only if it takes at most this much memory
@@ -43,9 +45,8 @@ class ColumnCache:
         ft = self.features.get(key)
         if ft is None or ft["dtype"] not in NUMERIC_DTYPES:
             return False
-        shape = ft.get("shape") or (1,)
         itemsize = torch.empty((), dtype=getattr(torch, ft["dtype"])).element_size()
-        return len(self.hf_dataset) * itemsize * int(torch.tensor(shape).prod()) <= MAX_COLUMN_BYTES
+        return len(self.hf_dataset) * itemsize * math.prod(ft.get("shape") or (1,)) <= MAX_COLUMN_BYTES
 
     def column(self, key: str) -> torch.Tensor | None:
         if key not in self.columns:
@@ -97,8 +98,7 @@ def get_query_timestamps(original, reader, current_ts: float, query_indices: dic
 
 
 def needs_patch(version: str) -> bool:
-    release = Version(version).release
-    return any(".".join(map(str, release[:2])) == series for series in PATCHED_VERSIONS)
+    return in_series(version, PATCHED_VERSIONS)
 
 
 def _patched(replacement, current):

@@ -8,7 +8,10 @@ no-grad eq. 5 references), transformer forward (Viper's self-attention stack; AC
 decoder and VAE encoder), the rest of the forward (tokenisers, heads, loss), backward, optimizer
 step. Inference stages (one `select_action` per control step at mu = 1, ACT one query per step):
 backbone, transformer, rest. Each variant (`--variants`) is measured for both policies:
-"fp32" as shipped, "channels_last" (the backbone's convolutions in NHWC), "bf16" (autocast, what
+"fp32" as shipped (Viper trains its backbone on channels-last frames, `backbone_channels_last`;
+ACT NCHW), "nchw" (Viper only: `backbone_channels_last=False`, the code before that option, and
+the layout of every Viper row in results measured before it), "channels_last" (the backbone's
+weights in NHWC too, so its convolutions run NHWC in both policies), "bf16" (autocast, what
 `--policy.use_amp=true` gives in lerobot-train and lerobot-eval), "compile" (`torch.compile` of
 the whole model, in place; stages are not split there, hooks would break its graphs),
 "frozen_stem" (Viper only: the pretrained configuration's backbone, conv1 + layer1 frozen and
@@ -56,7 +59,8 @@ PRESETS = {
     "camera": ((96, 128), 16, SMALL, SMALL_ACT),
     "paper": ((480, 640), 2, {}, {}),
 }
-VARIANTS = ("fp32", "channels_last", "bf16", "compile", "frozen_stem")
+VARIANTS = ("fp32", "nchw", "channels_last", "bf16", "compile", "frozen_stem")
+VIPER_ONLY = ("nchw", "frozen_stem")
 ENV_DIM = 7
 
 
@@ -75,6 +79,7 @@ def make(kind, image, overrides, variant="fp32"):
         cfg = ViperConfig(input_features=inputs, output_features=outputs, device="cpu", **overrides)
         if variant == "frozen_stem":  # what pretrained weights select (refused without them: set after validation)
             cfg.freeze_backbone_stem, cfg.backbone_norm = True, "frozen_batch_norm"
+        cfg.backbone_channels_last = variant != "nchw"
         return ViperPolicy(cfg)
     return ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device="cpu",
                                pretrained_backbone_weights=None, **overrides))
@@ -244,8 +249,8 @@ def main():
                 torch.manual_seed(0)
                 data = data_seconds_per_batch(root, make(kind, image, kw), batch_size, args.data_batches)
                 for variant in args.variants:
-                    if (image is None and variant in ("channels_last", "frozen_stem")) or (
-                            kind == "act" and variant == "frozen_stem"):
+                    if (image is None and variant in ("nchw", "channels_last", "frozen_stem")) or (
+                            kind == "act" and variant in VIPER_ONLY):
                         continue
                     torch.manual_seed(0)
                     policy, stages = make(kind, image, kw, variant), Stages()

@@ -22,6 +22,22 @@ def test_wilson_interval_matches_known_values():
         wilson(0, 0)
 
 
+def test_the_wall_clock_budget_not_the_step_calibration_ends_training(tmp_path):
+    """--steps leaves 1.5x headroom over the budget's calibrated steps (a policy faster than its
+    s_per_step still trains the whole budget; before, the calibrated count cut it short), except
+    for the cosine variant, whose schedule anneals over --steps."""
+    viper = Training(tmp_path, Cell("TransferCube-v0", "viper", "state"))
+    assert viper.save_every == round(2.5 * 60 / 0.9) == 167
+    assert viper.total_steps == 167 * 12 and viper.total_steps * 0.9 >= 1.5 * 20 * 60
+    cosine = Training(tmp_path, Cell("TransferCube-v0", "viper-cosine", "state"))
+    assert cosine.total_steps == 167 * 8
+    viper.dir.mkdir(parents=True)
+    viper.times_file.write_text(json.dumps({"167": 100.0, "1336": 900.0}))
+    assert not viper.done()  # the calibrated step count reached at 15 min: the budget is not spent
+    viper.times_file.write_text(json.dumps({"167": 100.0, "1503": 1201.0}))
+    assert viper.done()
+
+
 def test_grids_cover_the_issue_and_share_cells_once():
     state = grid("state")
     assert {(c.task, c.policy) for c in state} == {(t, p) for t in grid_mod.TASKS for p in ("viper", "act", "dp")}
@@ -63,6 +79,7 @@ def test_report_from_the_results_file_alone(tmp_path):
             _row("TransferCube-v0", "act", 84, mode="ensemble"), _row("TransferCube-v0", "dp", 10),
             _row("TransferCube-v0", "viper-actions-only", 70),
             _row("TransferCube-v0", "viper", 40, lr=3e-4), _row("TransferCube-v0", "viper", 60, lr=1e-4)]
+    rows[0]["lr_from_search"] = 3e-4
     results = tmp_path / "results.jsonl"
     results.write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert finished_cells(results) == {r["cell"] for r in rows}
@@ -73,6 +90,12 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert "Viper 88% vs act (ensemble) 84%: no measurable difference" in report
     assert "Table II layout" in report and "viper-actions-only (default) | 70%" in report
     assert "| viper | 0.0003 | 40%" in report
+    # The configurations, relative to the project, and where the cells ran.
+    assert "- **act**, state: `--policy.type=act --policy.pretrained_backbone_weights=null" in report
+    assert "--config_path=configs/viper_cpu_state.json" in report and str(grid_mod.CONFIGS) not in report
+    assert "`; evaluated default: as trained. Learning rate from the search: 0.0003." in report
+    assert "evaluated chunk: as trained; mu1: --policy.n_action_steps=1; ensemble:" in report
+    assert "| 7: TransferCube-v0/state/viper/seed0, " in report and "| not recorded | not recorded | test |" in report
     png = (tmp_path / "out" / "curve_TransferCube-v0_state.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -91,6 +114,7 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
     assert [(e["mode"], e["mark_min"]) for e in row["evals"]] == [("mu1", 0.15), ("mu4", 0.15), ("mu1", 0.3), ("mu4", 0.3)]
     assert all(e["episodes"] == 2 and 0 <= e["success_pct"] <= 100 for e in row["evals"])
     assert row["train_s"] >= 0.3 * 60 * 0.5 and row["s_per_step"] > 0 and row["policy_type"] == "viper"
+    assert "CPU cores" in row["machine"] and row["note"] == "test"
     assert finished_cells(results) == {cell.key}
     # Resuming: the finished training is not run again, nor are the evaluations already on disk.
     commands = (tmp_path / "runs" / cell.key / "command.txt").read_text()

@@ -511,6 +511,44 @@ def test_pooled_image_tokens_shrink_the_grid_and_keep_one_path():
     torch.testing.assert_close(cached, scratch)
 
 
+def test_channels_last_backbone_learns_the_same_and_saves_like_nchw(tmp_path):
+    """backbone_channels_last: in training the backbone runs NHWC (its layer4 maps come out
+    channels-last; at inference NCHW), the features, the loss and the gradient equal the NCHW run up to float rounding (the gradient
+    as a whole: through train-mode BatchNorm over a few cells single entries differ by ~1%), and
+    parameters, gradients and Adam's moments stay in the default layout, so LeRobot's safetensors
+    savers (model and optimizer state, which refuse non-contiguous tensors) write them and they
+    load back."""
+    from lerobot.optim.optimizers import load_optimizer_state, save_optimizer_state
+
+    results = {}
+    for nhwc in (False, True):
+        policy = make_policy(backbone_channels_last=nhwc)
+        batch = random_training_batch(policy.config)
+        with torch.no_grad():
+            assert policy.eval().model.encode_images(batch[IMG][:, 0]).is_contiguous()
+            maps = policy.train().model.encode_images(batch[IMG][:, 0])
+        assert maps.is_contiguous(memory_format=torch.channels_last) == nhwc
+        loss, _ = policy.train().forward(batch)
+        loss.backward()
+        grads = [p.grad.flatten() for p in policy.parameters() if p.grad is not None]
+        results[nhwc] = maps, loss.detach(), torch.cat(grads), len(grads)
+    (maps, loss, grad, n), (maps_ref, loss_ref, grad_ref, n_ref) = results[True], results[False]
+    assert (maps - maps_ref).norm() / maps_ref.norm() < 1e-4
+    torch.testing.assert_close(loss, loss_ref, rtol=1e-5, atol=1e-6)
+    assert n == n_ref and (grad - grad_ref).norm() / grad_ref.norm() < 2e-3
+    assert all(p.is_contiguous() and (p.grad is None or p.grad.is_contiguous()) for p in policy.parameters())
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    optimizer.step()
+    (tmp_path / "optim").mkdir()
+    save_optimizer_state(optimizer, tmp_path / "optim")
+    policy.save_pretrained(tmp_path / "model")
+    loaded = ViperPolicy.from_pretrained(tmp_path / "model")
+    assert loaded.config.backbone_channels_last
+    for (name, a), b in zip(policy.state_dict().items(), loaded.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, msg=name)
+    load_optimizer_state(torch.optim.AdamW(loaded.parameters(), lr=1e-4), tmp_path / "optim")
+
+
 def test_camera_with_wrong_channel_count_is_refused_naming_it():
     with pytest.raises(ValueError, match="wrist.*\\(1, 72, 96\\)"):
         make_policy(cameras={IMG: (3, 96, 128), WRIST: (1, 72, 96)})

@@ -237,6 +237,26 @@ def test_out_of_order_and_same_replan_perturbations_are_analysed(trained):
 
 
 @pytest.mark.slow
+def test_the_suites_shared_unperturbed_episode_equals_a_fresh_one(trained):
+    """nominal_cache: the second perturbation kind reuses the first's unperturbed episode (same
+    checkpoint, task, seed, mu), and what it reuses is what a fresh analysis computes."""
+    ckpt, data = trained
+    cache = {}
+    push = analyse(ckpt, "TransferCube-v0", data, [Perturbation("push", 10, 0, (0.03, 0, 0))], max_steps=30,
+                   nominal_cache=cache)
+    assert len(cache) == 1
+    joints = analyse(ckpt, "TransferCube-v0", data, [Perturbation("joints", 10, "left", (0.1,))], max_steps=30,
+                     nominal_cache=cache)
+    assert len(cache) == 1
+    fresh = analyse(ckpt, "TransferCube-v0", data, [Perturbation("joints", 10, "left", (0.1,))], max_steps=30)
+    nominal = [r["V_N_nominal"] for r in fresh.steps]
+    assert [r["V_N_nominal"] for r in joints.steps] == nominal == [r["V_N_nominal"] for r in push.steps]
+    assert [r["V_N"] for r in joints.steps] == [r["V_N"] for r in fresh.steps]
+    analyse(ckpt, "TransferCube-v0", data, [], max_steps=30, mu=2, nominal_cache=cache)
+    assert len(cache) == 2  # another mu is another episode
+
+
+@pytest.mark.slow
 def test_clear_errors(trained, tmp_path):
     ckpt, data = trained
     with pytest.raises(ValueError, match="past the episode's end"):

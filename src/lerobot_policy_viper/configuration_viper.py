@@ -72,6 +72,13 @@ class ViperConfig(PreTrainedConfig):
             one token per layer4 cell (300 per 480x640 frame); 2 divides the image tokens by about
             4, and with them the transformer's cost at high resolution (issue 13: a documented,
             ablated deviation, never the paper preset's default).
+        backbone_channels_last: in training, feed the backbone its frames in channels-last
+            (NHWC) memory format, so its convolutions and BatchNorm run NHWC kernels (oneDNN on
+            CPU, cuDNN on CUDA). Inference stays NCHW: with one frame per step, reordering the
+            weights for each call costs more than NHWC saves. The parameters stay in the default
+            layout (checkpoints and optimizer state are unchanged and load either way); features,
+            loss and gradient equal the NCHW ones up to float rounding (tested). False: NCHW
+            throughout. Measured in `benchmarks/profile_policy.py` (issue 13).
         dim_model: transformer width.
         n_heads: attention heads.
         dim_feedforward: MLP hidden size.
@@ -138,6 +145,7 @@ class ViperConfig(PreTrainedConfig):
     freeze_backbone_stem: bool | None = None
     backbone_norm: str | None = None
     image_token_pool: int = 1
+    backbone_channels_last: bool = True
 
     # Transformer.
     dim_model: int = 512

@@ -158,8 +158,10 @@ class ViperModel(nn.Module):
         """
         backbone = self.target_backbone if target and self.target_backbone is not None else self.backbone
         lead = images.shape[:-3]
-        maps = backbone(images.flatten(0, -4))
-        return maps.unflatten(0, lead)
+        frames = images.flatten(0, -4)
+        if self.config.backbone_channels_last and self.training:
+            frames = frames.contiguous(memory_format=torch.channels_last)
+        return backbone(frames).unflatten(0, lead)
 
     def frame_features(self, images: Tensor, target: bool = False) -> Tensor:
         """(..., 3, h, w) normalised images of one camera -> (..., P_c, C) grid features, the

@@ -52,6 +52,10 @@ class PolicySpec:
             spacing in steps (the recorded wall-clock of each checkpoint is what the curves use).
         lr_flags: the learning-rate flags the lr search sets, formatted with the value.
         trains_as: share the trained models of another spec (an inference-only variant).
+        step_headroom: `--steps` is the budget's calibrated step count times this, so that the
+            wall-clock budget, not the calibration, ends training (a policy faster than its
+            s_per_step still trains for the whole budget). 1.0 for schedules that decay over
+            `--steps` (cosine): they then anneal to zero at the budget's calibrated step count.
     """
 
     name: str
@@ -60,6 +64,7 @@ class PolicySpec:
     s_per_step: dict[str, float] = field(default_factory=dict)
     lr_flags: tuple[str, ...] = ("--policy.optimizer_lr={lr}",)
     trains_as: str | None = None
+    step_headroom: float = 1.5
 
 
 COMMON = ("--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=2",
@@ -85,7 +90,7 @@ POLICIES: dict[str, PolicySpec] = {
     "dp": PolicySpec("dp", {"state": (*_DP, "--batch_size=32"),
                             "camera": (*_DP, "--policy.crop_shape=[88,120]", "--policy.use_group_norm=true",
                                        "--batch_size=32")},
-                     s_per_step={"state": 0.5, "camera": 1.5}),
+                     s_per_step={"state": 0.3, "camera": 1.5}),
     # Viper's Table II ablations and the attribution study (each switch alone).
     "viper-actions-only": PolicySpec("viper-actions-only", {k: (*v, "--policy.predict_states=false") for k, v in _VIPER.items()},
                                      s_per_step={"state": 0.9}),
@@ -99,7 +104,8 @@ POLICIES: dict[str, PolicySpec] = {
         "viper-one-extero-frame", {k: (*v, "--policy.image_history_frames=1", "--policy.image_target_steps=[50]")
                                    for k, v in _VIPER.items()}, s_per_step={"state": 0.8}),
     "viper-cosine": PolicySpec("viper-cosine", {k: (*v, "--policy.scheduler=cosine_annealing_with_warmup")
-                                                for k, v in _VIPER.items()}, s_per_step={"state": 0.9}),
+                                                for k, v in _VIPER.items()}, s_per_step={"state": 0.9},
+                               step_headroom=1.0),
     "viper-chunked": PolicySpec("viper-chunked", _VIPER, eval_modes={"mu50": ("--policy.n_action_steps=50",)},
                                 s_per_step={"state": 0.9}, trains_as="viper"),
 }

@@ -10,7 +10,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from ..tasks.tasks import TASKS
-from .grid import ABLATIONS, ATTRIBUTION, BASELINES
+from .grid import ABLATIONS, ATTRIBUTION, BASELINES, COMMON, CONFIGS, POLICIES
 from .stats import overlap
 
 
@@ -117,6 +117,31 @@ def curves(rows: list[dict], dest: Path) -> list[Path]:
     return paths
 
 
+def configurations(rows: list[dict]) -> list[str]:
+    """What each policy trained with (its lerobot-train flags per track, paths relative to the
+    project), its evaluated inference modes, and where and beside what the cells ran."""
+    root = f"{CONFIGS.parent}/"
+    lines = ["## Configurations", "", "Every cell also gets the data, output, `--steps` and `--save_freq` flags "
+             "(`src/lerobot_policy_viper/bench/runner.py`); lr-search cells add their learning rate.", ""]
+    for policy, track in sorted({(r["policy"], r["track"]) for r in rows}):
+        spec = POLICIES.get(policy)
+        if spec is None or track not in spec.flags:
+            continue
+        flags = " ".join((*spec.flags[track], *COMMON)).replace(root, "")
+        modes = "; ".join(f"{m}: {' '.join(o) or 'as trained'}" for m, o in spec.eval_modes.items())
+        lrs = sorted({r["lr_from_search"] for r in rows if (r["policy"], r["track"], r["lr"]) == (policy, track, None)
+                      and r["lr_from_search"] is not None})
+        searched = f" Learning rate from the search: {', '.join(f'{lr:g}' for lr in lrs)}." if lrs else ""
+        lines.append(f"- **{policy}**, {track}: `{flags}`; evaluated {modes}.{searched}")
+    lines += ["", "| cells | machine | commit | what else shared the machine |", "|---|---|---|---|"]
+    groups = defaultdict(list)
+    for r in rows:
+        groups[(r.get("machine") or "not recorded", r.get("commit") or "not recorded", r["note"])].append(r["cell"])
+    for (where, commit, note), cells in groups.items():
+        lines.append(f"| {len(cells)}: {', '.join(cells[:3])}{', ...' if len(cells) > 3 else ''} | {where} | {commit} | {note} |")
+    return lines + [""]
+
+
 def write_report(results: Path, dest: Path, timing_file: Path | None = None) -> Path:
     rows = load(results)
     timing = json.loads(timing_file.read_text()) if timing_file and timing_file.is_file() else {}
@@ -133,6 +158,7 @@ def write_report(results: Path, dest: Path, timing_file: Path | None = None) -> 
         t = table(rows, "state", policies, timing)
         if t:
             parts += [f"## {title}", "", t, ""]
+    parts += configurations(rows)
     lr_rows = [r for r in rows if r["lr"] is not None]
     if lr_rows:
         parts += ["## Learning-rate search", "", "| policy | lr | success | steps |", "|---|---|---|---|"]

@@ -57,7 +57,8 @@ class Training:
         self.times_file = self.dir / "checkpoint_times.json"
         spec, track = cell.spec, cell.track_spec
         self.save_every = max(1, round(track.save_min * 60 / spec.s_per_step[cell.track]))
-        self.total_steps = self.save_every * math.ceil(cell.budget / track.save_min)
+        budget_steps = self.save_every * math.ceil(cell.budget / track.save_min)
+        self.total_steps = self.save_every * math.ceil(budget_steps * spec.step_headroom / self.save_every)
 
     @property
     def times(self) -> dict[str, float]:
@@ -178,10 +179,29 @@ def run_cell(out: Path, cell: Cell, results: Path, note: str, lr: float | None =
            "lr": cell.lr, "lr_from_search": lr, "budget_min": cell.budget, "train_steps": last, "train_s": times[str(last)],
            "s_per_step": round(times[str(last)] / last, 3),
            "samples_per_s": round(last * config_batch(training) / times[str(last)], 2),
-           "policy_type": config.get("type"), "evals": evals, "eval_seed": EVAL_SEED, "note": note}
+           "policy_type": config.get("type"), "evals": evals, "eval_seed": EVAL_SEED, "note": note,
+           "machine": machine(), "commit": commit()}
     with open(results, "a") as f:
         f.write(json.dumps(row) + "\n")
     return row
+
+
+def machine() -> str:
+    import platform
+
+    import torch
+
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return f"{platform.machine()}, {os.cpu_count()} CPU cores, {gpu}"
+
+
+def commit() -> str | None:
+    """The project's git commit the cell finished at (None outside a checkout)."""
+    proc = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parent)
+    if proc.returncode != 0:
+        return None
+    return proc.stdout.strip() or None
 
 
 def config_batch(training: Training) -> int:

@@ -201,7 +201,8 @@ def _rollout(policy, pre, post, env: AlohaTaskEnv, seed: int, perturbations: lis
 def analyse(checkpoint: str | Path, task: str, dataset: str | Path, perturbations: list[Perturbation],
             seed: int = 100_000, alpha: float = 0.5, max_steps: int = EPISODE_STEPS, neighbours: int = 5,
             window: int = 40, band: float = 0.5, alignment: str = "none", pairing: str = "nmpc",
-            mu: int | None = None, noise_after_perturbation: bool = False) -> StabilityReport:
+            mu: int | None = None, noise_after_perturbation: bool = False,
+            nominal_cache: dict | None = None) -> StabilityReport:
     """Run the checkpoint on `task` with `perturbations` and score every re-plan (see module doc).
 
     The same seed is also run without perturbations, for comparison (`V_N_nominal`). After each
@@ -210,6 +211,8 @@ def analyse(checkpoint: str | Path, task: str, dataset: str | Path, perturbation
     (`lyapunov.PAIRINGS`) and `mu` (actions executed per re-plan; default the checkpoint's) are
     recorded in the report. `noise_after_perturbation` replaces the executed actions by uniform
     noise from the first perturbation on (a control for which the analysis must report failure).
+    `nominal_cache` (a dict shared across calls) keeps the unperturbed episode per checkpoint,
+    task, seed and settings: a suite runs it once, not once per perturbation kind and control.
     """
     if alignment not in ALIGNMENTS:
         raise ValueError(f"Unknown alignment {alignment!r}; valid: {ALIGNMENTS}.")
@@ -231,8 +234,14 @@ def analyse(checkpoint: str | Path, task: str, dataset: str | Path, perturbation
     reference = build_reference(Demonstrations.load(dataset), reset_info["object_qpos"], k=neighbours)
     stats = _normaliser(pre)
     options = dict(alignment=alignment, pairing=pairing)
-    nominal_steps, nominal_costs, nominal_success = _rollout(policy, pre, post, env, seed, [], reference, stats,
-                                                             max_steps, **options)
+    key = (str(checkpoint), spec.name, seed, mu, max_steps, neighbours, alignment, pairing)
+    if nominal_cache is not None and key in nominal_cache:
+        nominal_steps, nominal_costs, nominal_success = nominal_cache[key]
+    else:
+        nominal_steps, nominal_costs, nominal_success = _rollout(policy, pre, post, env, seed, [], reference, stats,
+                                                                 max_steps, **options)
+        if nominal_cache is not None:
+            nominal_cache[key] = nominal_steps, nominal_costs, nominal_success
     noise_from = min(p.step for p in perturbations) if noise_after_perturbation and perturbations else None
     plan_steps, costs, success = _rollout(policy, pre, post, env, seed, perturbations, reference, stats, max_steps,
                                           noise_from=noise_from, **options)

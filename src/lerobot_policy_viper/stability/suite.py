@@ -107,11 +107,12 @@ def run_suite(checkpoints: dict[str, str], datasets: dict[str, str], results: Pa
     done = finished(results)
     results.parent.mkdir(parents=True, exist_ok=True)
     todo = [c for c in cases(list(checkpoints), kinds, seeds, mus, policies) if c.key not in done]
+    nominal: dict = {}  # unperturbed episodes, shared by the kinds and by "trained" and "noise"
     for i, case in enumerate(todo, 1):
         ckpt = early[case.task] if case.policy == "early" else checkpoints[case.task]
         report = analyse(ckpt, case.task, datasets[case.task], [perturbation(case.kind, step)], seed=case.seed,
                          alpha=0.5, max_steps=max_steps, band=band, mu=case.mu,
-                         noise_after_perturbation=case.policy == "noise").to_dict()
+                         noise_after_perturbation=case.policy == "noise", nominal_cache=nominal).to_dict()
         row = case_row(report, case, step, band) | {"checkpoint": str(ckpt), "note": note}
         with open(results, "a") as f:
             f.write(json.dumps(row) + "\n")

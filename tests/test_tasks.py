@@ -207,6 +207,20 @@ def test_bad_actions_are_rejected():
         env.step(np.full(14, np.nan))
 
 
+def test_an_unstable_simulation_ends_the_episode_as_a_failure():
+    """MuJoCo resets diverged physics to the model's default state by itself and goes on; before,
+    the episode went on from there (seen in a Diffusion Policy evaluation: 'huge value in QACC')."""
+    env = small_env("TransferCube-v0", obs_type="state")
+    obs, _ = env.reset(seed=0)
+    _, _, terminated, _, info = env.step(obs["agent_pos"])
+    assert not terminated and "unstable" not in info
+    env.sim.data.qvel[8] = 1e12
+    _, reward, terminated, truncated, info = env.step(obs["agent_pos"])
+    assert terminated and not truncated and reward == 0.0 and info == {"is_success": False, "unstable": True}
+    env.reset(seed=0)
+    assert not env.step(obs["agent_pos"])[2]
+
+
 def test_lerobot_env_type_builds_vector_envs():
     cfg = make_env_config("viper_aloha", task="CubeStorage-v0", observation_height=48, observation_width=64)
     assert cfg.features["pixels/top"].shape == (48, 64, 3)

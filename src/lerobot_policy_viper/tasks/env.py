@@ -152,6 +152,8 @@ class AlohaTaskEnv(gym.Env):
         if not np.isfinite(action).all():
             raise ValueError(f"action contains NaN or infinite values: {action}.")
         self.sim.step(action)
+        if self.sim.unstable:  # MuJoCo has reset the physics by itself: the episode failed here
+            return self.observation(), 0.0, True, False, {"is_success": False, "unstable": True}
         reward = self.task_spec.reward(self.sim)
         success = reward == MAX_REWARD
         return self.observation(), float(reward), success, False, {"is_success": success}

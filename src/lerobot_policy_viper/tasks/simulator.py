@@ -33,6 +33,10 @@ def apply_render_profile(model: mujoco.MjModel, profile: str) -> None:
         model.vis.quality.offsamples = 0
 
 
+UNSTABLE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                     mujoco.mjtWarning.mjWARN_BADQACC)
+
+
 class AlohaSimulator:
     """MjModel + MjData of one scene; `step` advances one 50 Hz control step (10 physics steps).
 
@@ -82,6 +86,13 @@ class AlohaSimulator:
     def step(self, action: np.ndarray) -> None:
         self.data.ctrl[:] = self._mocap_ctrl(action) if self.end_effector else self._joint_ctrl(action)
         mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+
+    @property
+    def unstable(self) -> bool:
+        """MuJoCo met a NaN or huge qpos, qvel or qacc since the last reset. It then resets the
+        physics to the model's default state by itself and goes on, so what follows is no longer
+        the episode (`AlohaTaskEnv.step` ends it)."""
+        return any(self.data.warning[w].number for w in UNSTABLE_WARNINGS)
 
     @staticmethod
     def _joint_ctrl(a: np.ndarray) -> np.ndarray:

@@ -196,8 +196,9 @@ def machine() -> str:
 
 
 def commit() -> str | None:
-    """The project's git commit the cell finished at (None outside a checkout)."""
-    proc = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+    """The project's git commit the cell finished at, "-dirty" with uncommitted changes (None
+    outside a checkout)."""
+    proc = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=7"], capture_output=True, text=True,
                           cwd=Path(__file__).resolve().parent)
     if proc.returncode != 0:
         return None

@@ -335,6 +335,27 @@ def test_suite_cli_runs_resumes_and_reports(trained, tmp_path):
     assert bad.returncode == 2 and "Nope" in bad.stderr
 
 
+@pytest.mark.slow
+def test_issue_10_driver_plans_from_the_bench_cells_and_names_what_is_missing(tmp_path):
+    """benchmarks/stability_suite.py --dry-run: without a finished bench cell it says which
+    viper-bench command makes it; with one it plans the suite and the monitor on the checkpoint
+    nearest 20 minutes, and runs nothing."""
+    script = [BIN / "python", "benchmarks/stability_suite.py", "--dry-run", "--bench-out", tmp_path,
+              "--bench-results", tmp_path / "results.jsonl", "--tasks", "TransferCube-v0", "Insertion-v0"]
+    empty = run(script, check=False)
+    assert empty.returncode == 2 and "viper-bench run --grid state --only Insertion-v0/state/viper" in empty.stderr
+    cell = tmp_path / "runs" / "TransferCube-v0" / "state" / "viper" / "seed0"
+    cell.mkdir(parents=True)
+    (cell / "checkpoint_times.json").write_text(json.dumps({"1002": 1025.3, "1169": 1190.4, "1336": 1360.4}))
+    planned = run(script, check=False)
+    assert planned.returncode == 1  # Insertion is still missing
+    ckpt = cell / "train" / "checkpoints" / "001169" / "pretrained_model"
+    assert f"--checkpoint TransferCube-v0={ckpt}" in planned.stdout
+    assert "--policies trained early noise --seeds 10 --mu 1 5" in planned.stdout
+    assert f"viper-stability monitor --checkpoint {ckpt} --task TransferCube-v0" in planned.stdout
+    assert not (tmp_path / "early").exists() and not list(tmp_path.glob("**/*.jsonl"))
+
+
 # ------------------------------------------------------------------------------ the monitor as a predictor
 def test_alarm_rules_and_their_scores():
     from lerobot_policy_viper.stability.monitor_eval import first_alarm, score

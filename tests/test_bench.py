@@ -52,6 +52,10 @@ def test_grids_cover_the_issue_and_share_cells_once():
     assert len(grid("state", seeds=3)) == 3 * len(state)
     chunked = Cell("TransferCube-v0", "viper-chunked", "state")
     assert chunked.train_key == Cell("TransferCube-v0", "viper", "state").key and chunked.estimated_min() < 10
+    attribution = {c.policy for c in grid("attribution")}
+    assert attribution == {"viper-actions-only", "viper-one-extero-frame", "viper-proprio-1", "viper-chunked",
+                           "viper-cosine"}
+    assert "--policy.proprio_input_steps=1" in Cell("TransferCube-v0", "viper-proprio-1", "state").train_flags()
     with pytest.raises(ValueError, match="Unknown grid 'nope'"):
         grid("nope")
 

@@ -419,6 +419,8 @@ def test_nan_in_state_names_the_key():
     [
         ({"horizon": 0}, "horizon.*0"),
         ({"image_token_pool": 0}, "image_token_pool.*0"),
+        ({"proprio_input_steps": 0}, "proprio_input_steps.*got 0"),
+        ({"proprio_input_steps": 99}, "proprio_input_steps.*got 99"),
         ({"n_action_steps": 9}, "n_action_steps.*9"),
         ({"proprio_history": 5}, "proprio_history.*5"),
         ({"image_target_steps": (4, 9)}, r"image_target_steps.*\(4, 9\)"),
@@ -547,6 +549,33 @@ def test_channels_last_backbone_learns_the_same_and_saves_like_nchw(tmp_path):
     for (name, a), b in zip(policy.state_dict().items(), loaded.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, msg=name)
     load_optimizer_state(torch.optim.AdamW(loaded.parameters(), lr=1e-4), tmp_path / "optim")
+
+
+def test_proprio_input_steps_hides_the_older_states_and_keeps_the_slots():
+    """proprio_input_steps=1 (the attribution study's switch): the model reads only the current
+    state, so changing any older state changes nothing, changing the current one does; the
+    predictions keep their shapes, it trains, and the default model has no mask token."""
+    assert make_policy().model.proprio_mask is None
+    policy = make_policy(env_dim=7, image=None, proprio_input_steps=1).eval()
+    cfg = policy.config
+    h = cfg.proprio_history
+    g = torch.Generator().manual_seed(0)
+    states, extero = torch.randn(2, h, 14, generator=g), torch.randn(2, cfg.image_history_frames, 7, generator=g)
+    with torch.no_grad():
+        ref = policy.model(states, extero)
+        older = states.clone()
+        older[:, : h - 1] += 5.0
+        current = states.clone()
+        current[:, -1] += 0.5
+        same, moved = policy.model(older, extero), policy.model(current, extero)
+    for key in ("action", "state"):
+        torch.testing.assert_close(same[key], ref[key])
+    assert not torch.allclose(moved["action"], ref["action"])
+    assert ref["state"].shape == (2, cfg.horizon, 14)
+    policy.train()
+    loss, _ = policy.forward(random_training_batch(cfg))
+    loss.backward()
+    assert policy.model.proprio_mask.grad is not None and torch.isfinite(loss)
 
 
 def test_camera_with_wrong_channel_count_is_refused_naming_it():

@@ -43,6 +43,12 @@ class ViperConfig(PreTrainedConfig):
             the paper's real robot).
         proprio_history: number of past proprio states fed to the model (t-H+1..t); must be at
             least `horizon`, because the last N proprio output tokens predict x(n+1)..x(n+N).
+        proprio_input_steps: how many of the most recent proprio states the model reads (None,
+            default: all `proprio_history`). With k < H the older H - k states enter the encoder
+            as zeros (its time convolution cannot reach them) and their tokens are one learned
+            mask token: the positions stay (output slots for the predicted states), their
+            content is gone. An ablation (1 = only the current state, as ACT reads it; the
+            benchmark's attribution study), not the paper's model.
         image_history_frames: camera frames (or environment-state frames) in the history.
         image_history_stride: steps between those frames (5 frames, stride 10: t-40..t).
         image_target_steps: sparse k at which the future exteroceptive features are predicted
@@ -126,6 +132,7 @@ class ViperConfig(PreTrainedConfig):
     horizon: int = 50
     n_action_steps: int = 1
     proprio_history: int = 50
+    proprio_input_steps: int | None = None
     image_history_frames: int = 5
     image_history_stride: int = 10
     image_target_steps: tuple[int, ...] = (10, 20, 30, 40, 50)
@@ -197,6 +204,10 @@ class ViperConfig(PreTrainedConfig):
             raise ValueError(
                 f"`n_action_steps` (mu={self.n_action_steps}) must not exceed `horizon` (N={self.horizon})."
             )
+        if self.proprio_input_steps is not None and not (
+                isinstance(self.proprio_input_steps, int) and 1 <= self.proprio_input_steps <= self.proprio_history):
+            raise ValueError(f"`proprio_input_steps` must be None or in 1..proprio_history ({self.proprio_history}), "
+                             f"got {self.proprio_input_steps!r}.")
         if self.proprio_history < self.horizon:
             raise ValueError(
                 f"`proprio_history` ({self.proprio_history}) must be >= `horizon` ({self.horizon}): the last "

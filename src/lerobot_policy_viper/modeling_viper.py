@@ -120,6 +120,8 @@ class ViperModel(nn.Module):
 
         self.proprio_encoder = ProprioEncoder(config, self.state_dim)
         self.proprio_pos = nn.Parameter(torch.randn(config.proprio_history, d) * 0.02)
+        masked = config.proprio_input_steps is not None and config.proprio_input_steps < config.proprio_history
+        self.proprio_mask = nn.Parameter(torch.zeros(d)) if masked else None  # the unread states' token
         self.action_queries = nn.Parameter(torch.randn(config.horizon, d) * 0.02)
 
         if config.uses_images:
@@ -149,6 +151,18 @@ class ViperModel(nn.Module):
         self.action_head = nn.Linear(d, self.action_dim)
         self.state_head = nn.Linear(d, self.state_dim) if config.predict_states else None
         self.extero_head = nn.Linear(d, self.extero_channels) if self.n_targets else None
+
+    # ---- proprioceptive tokens
+    def proprio_tokens(self, state_history: Tensor) -> Tensor:
+        """(B, H, S) normalised states -> (B, H, D) tokens with their positions. With
+        `proprio_input_steps` k < H only the last k states are read (config: the ablation)."""
+        if self.proprio_mask is None:
+            return self.proprio_encoder(state_history) + self.proprio_pos
+        b, h, _ = state_history.shape
+        hidden = h - self.config.proprio_input_steps
+        visible = torch.cat([torch.zeros_like(state_history[:, :hidden]), state_history[:, hidden:]], dim=1)
+        tokens = self.proprio_encoder(visible)[:, hidden:]
+        return torch.cat([self.proprio_mask.expand(b, hidden, -1), tokens], dim=1) + self.proprio_pos
 
     # ---- exteroceptive encoding
     def encode_images(self, images: Tensor, target: bool = False) -> Tensor:
@@ -229,7 +243,7 @@ class ViperModel(nn.Module):
         n = self.config.horizon
         x = torch.cat(
             [
-                self.proprio_encoder(state_history) + self.proprio_pos,
+                self.proprio_tokens(state_history),
                 self.extero_tokens(extero),
                 self.action_queries.expand(b, -1, -1),
             ],

@@ -103,6 +103,8 @@ POLICIES: dict[str, PolicySpec] = {
     "viper-one-extero-frame": PolicySpec(
         "viper-one-extero-frame", {k: (*v, "--policy.image_history_frames=1", "--policy.image_target_steps=[50]")
                                    for k, v in _VIPER.items()}, s_per_step={"state": 0.8}),
+    "viper-proprio-1": PolicySpec("viper-proprio-1", {k: (*v, "--policy.proprio_input_steps=1")
+                                                      for k, v in _VIPER.items()}, s_per_step={"state": 0.9}),
     "viper-cosine": PolicySpec("viper-cosine", {k: (*v, "--policy.scheduler=cosine_annealing_with_warmup")
                                                 for k, v in _VIPER.items()}, s_per_step={"state": 0.9},
                                step_headroom=1.0),
@@ -171,7 +173,9 @@ class Cell:
 
 BASELINES = ("viper", "act", "dp")
 ABLATIONS = ("viper-actions-only", "viper-horizon1", "viper-no-soft-constraints")
-ATTRIBUTION = ("viper-actions-only", "viper-one-extero-frame", "viper-chunked", "viper-cosine")
+# Each of Viper's ingredients switched alone: state prediction, the exteroceptive history (one frame),
+# the proprio history (the current state only), mu = 1 re-planning (chunked: mu = 50), the lr schedule.
+ATTRIBUTION = ("viper-actions-only", "viper-one-extero-frame", "viper-proprio-1", "viper-chunked", "viper-cosine")
 LR_VALUES = (3e-5, 1e-4, 3e-4)
 LR_SEARCH_MIN = 10  # short runs
 

@@ -72,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     ap.add_argument("--bench-out", type=Path, default=BENCH_OUT, help="viper-bench's --out")
     ap.add_argument("--bench-results", type=Path, default=BENCH_RESULTS, help="viper-bench's --results")
+    ap.add_argument("--suite-results", type=Path, default=SUITE_RESULTS, help="cases (JSONL); the report goes beside it")
+    ap.add_argument("--monitor-results", type=Path, default=MONITOR_RESULTS, help="episodes (JSONL); report beside")
     args = ap.parse_args(argv)
     os.chdir(ROOT)  # every path here, and every path recorded, is relative to the project
 
@@ -84,17 +86,25 @@ def main(argv: list[str] | None = None) -> int:
     if not ready:
         return 2
     suite = [BIN / "viper-stability", "suite", "--policies", "trained", "early", "noise", "--seeds", str(args.seeds),
-             "--mu", *map(str, args.mu), "--results", SUITE_RESULTS, "--dest", SUITE_RESULTS.parent, "--note", args.note]
+             "--mu", *map(str, args.mu), "--results", args.suite_results, "--dest", args.suite_results.parent,
+             "--note", args.note]
     lr = best_lrs(args.bench_results).get("viper")  # the bench cells' learning rate (the lr search's choice)
     for task, (ckpt, data) in ready.items():
         early = early_checkpoint(task, data, lr, args.dry_run)
         suite += ["--checkpoint", f"{task}={ckpt}", "--dataset", f"{task}={data}", "--early-checkpoint", f"{task}={early}"]
+    from lerobot_policy_viper.stability.suite import KINDS, cases, finished
+
+    todo = [c for c in cases(list(ready), list(KINDS), list(range(100_000, 100_000 + args.seeds)), args.mu,
+                             ["trained", "early", "noise"]) if c.key not in finished(args.suite_results)]
+    nominal = {(c.policy == "early", c.task, c.seed, c.mu) for c in todo}  # "noise" shares "trained"'s
+    print(f"suite: {len(todo)} cases to run ({len(todo) + len(nominal)} episodes with the unperturbed ones) "
+          f"on {', '.join(ready)}", flush=True)
     commands = [suite]
     if not args.skip_monitor and args.monitor_task in ready:
         ckpt, data = ready[args.monitor_task]
         commands.append([BIN / "viper-stability", "monitor", "--checkpoint", ckpt, "--task", args.monitor_task,
-                         "--dataset", data, "--seeds", str(args.monitor_seeds), "--results", MONITOR_RESULTS,
-                         "--dest", MONITOR_RESULTS.parent, "--note", args.note])
+                         "--dataset", data, "--seeds", str(args.monitor_seeds), "--results", args.monitor_results,
+                         "--dest", args.monitor_results.parent, "--note", args.note])
     for cmd in commands:
         text = shlex.join(map(str, cmd)).replace(f"{BIN}/", ".venv/bin/")
         print(text, flush=True)

@@ -341,7 +341,8 @@ def test_issue_10_driver_plans_from_the_bench_cells_and_names_what_is_missing(tm
     viper-bench command makes it; with one it plans the suite and the monitor on the checkpoint
     nearest 20 minutes, and runs nothing."""
     script = [BIN / "python", "benchmarks/stability_suite.py", "--dry-run", "--bench-out", tmp_path,
-              "--bench-results", tmp_path / "results.jsonl", "--tasks", "TransferCube-v0", "Insertion-v0"]
+              "--bench-results", tmp_path / "results.jsonl", "--suite-results", tmp_path / "suite" / "cases.jsonl",
+              "--monitor-results", tmp_path / "monitor" / "episodes.jsonl", "--tasks", "TransferCube-v0", "Insertion-v0"]
     empty = run(script, check=False)
     assert empty.returncode == 2 and "viper-bench run --grid state --only Insertion-v0/state/viper" in empty.stderr
     cell = tmp_path / "runs" / "TransferCube-v0" / "state" / "viper" / "seed0"
@@ -352,6 +353,7 @@ def test_issue_10_driver_plans_from_the_bench_cells_and_names_what_is_missing(tm
     ckpt = cell / "train" / "checkpoints" / "001169" / "pretrained_model"
     assert f"--checkpoint TransferCube-v0={ckpt}" in planned.stdout
     assert "--policies trained early noise --seeds 10 --mu 1 5" in planned.stdout
+    assert "suite: 180 cases to run (220 episodes with the unperturbed ones) on TransferCube-v0" in planned.stdout
     assert f"viper-stability monitor --checkpoint {ckpt} --task TransferCube-v0" in planned.stdout
     assert not (tmp_path / "early").exists() and not list(tmp_path.glob("**/*.jsonl"))
 

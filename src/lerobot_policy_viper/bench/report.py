@@ -155,7 +155,7 @@ def write_report(results: Path, dest: Path, timing_file: Path | None = None) -> 
             parts += [f"## Table I layout, {track} track", "", t, "", *comparisons(rows, track), ""]
     for title, policies in (("Table II layout (ablations), state track", ("viper", *ABLATIONS)),
                             ("Attribution (each ingredient switched alone), state track", ("viper", *ATTRIBUTION))):
-        t = table(rows, "state", policies, timing)
+        t = table(rows, "state", policies, timing) if any(r["policy"] in policies[1:] for r in rows) else ""
         if t:
             parts += [f"## {title}", "", t, ""]
     parts += configurations(rows)

@@ -61,6 +61,7 @@ PRESETS = {
 }
 VARIANTS = ("fp32", "nchw", "channels_last", "bf16", "compile", "frozen_stem")
 VIPER_ONLY = ("nchw", "frozen_stem")
+IMAGE_ONLY = ("nchw", "channels_last", "frozen_stem")  # backbone variants: nothing to vary without images
 ENV_DIM = 7
 
 
@@ -249,7 +250,7 @@ def main():
                 torch.manual_seed(0)
                 data = data_seconds_per_batch(root, make(kind, image, kw), batch_size, args.data_batches)
                 for variant in args.variants:
-                    if (image is None and variant in ("nchw", "channels_last", "frozen_stem")) or (
+                    if (image is None and variant in IMAGE_ONLY) or (
                             kind == "act" and variant in VIPER_ONLY):
                         continue
                     torch.manual_seed(0)

@@ -92,12 +92,12 @@ def main(argv: list[str] | None = None) -> int:
     for task, (ckpt, data) in ready.items():
         early = early_checkpoint(task, data, lr, args.dry_run)
         suite += ["--checkpoint", f"{task}={ckpt}", "--dataset", f"{task}={data}", "--early-checkpoint", f"{task}={early}"]
-    from lerobot_policy_viper.stability.suite import KINDS, cases, finished
+    from lerobot_policy_viper.stability.suite import KINDS, cases, finished, unperturbed_episodes
 
     todo = [c for c in cases(list(ready), list(KINDS), list(range(100_000, 100_000 + args.seeds)), args.mu,
                              ["trained", "early", "noise"]) if c.key not in finished(args.suite_results)]
-    nominal = {(c.policy == "early", c.task, c.seed, c.mu) for c in todo}  # "noise" shares "trained"'s
-    print(f"suite: {len(todo)} cases to run ({len(todo) + len(nominal)} episodes with the unperturbed ones) "
+    print(f"suite: {len(todo)} cases to run ({len(todo) + len(unperturbed_episodes(todo))} episodes with the "
+          "unperturbed ones) "
           f"on {', '.join(ready)}", flush=True)
     commands = [suite]
     if not args.skip_monitor and args.monitor_task in ready:

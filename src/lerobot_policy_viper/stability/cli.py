@@ -95,18 +95,26 @@ def _per_task(pairs: list[str], flag: str) -> dict[str, str]:
     return out
 
 
+def _seeds(n: int) -> list[int]:
+    """The held-out evaluation seeds 100000.. (the benchmark's)."""
+    return list(range(100_000, 100_000 + n))
+
+
+def _provenance() -> tuple[str, str]:
+    """(this command line, this machine) for the reports."""
+    return "viper-stability " + shlex.join(sys.argv[1:]), f"{platform.machine()} {os.cpu_count()}-core CPU"
+
+
 def suite(args) -> int:
     if not args.report_only:
         checkpoints = _per_task(args.checkpoint, "--checkpoint")
         if not checkpoints:
             raise ValueError("--checkpoint TASK=PATH is required (repeat per task).")
         run_suite(checkpoints, _per_task(args.dataset, "--dataset"), args.results, args.kinds,
-                  list(range(100_000, 100_000 + args.seeds)), args.mu, args.policies,
+                  _seeds(args.seeds), args.mu, args.policies,
                   early=_per_task(args.early_checkpoint, "--early-checkpoint"), step=args.step, max_steps=args.steps,
                   note=args.note, log=lambda line: print(line, flush=True))
-    command = "viper-stability " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    machine = f"{platform.machine()} {os.cpu_count()}-core CPU"
-    for path in write_report(args.results, args.dest, command, machine):
+    for path in write_report(args.results, args.dest, *_provenance()):
         print(f"wrote {path}")
     return 0
 
@@ -114,11 +122,10 @@ def suite(args) -> int:
 def monitor(args) -> int:
     get_task(args.task)
     if not args.report_only:
-        record_episodes(args.checkpoint, args.task, args.dataset, list(range(100_000, 100_000 + args.seeds)),
+        record_episodes(args.checkpoint, args.task, args.dataset, _seeds(args.seeds),
                         args.kinds, args.step, args.results, max_steps=args.steps, note=args.note,
                         log=lambda line: print(line, flush=True))
-    command = "viper-stability " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    for path in monitor_report(args.results, args.dest, command, f"{platform.machine()} {os.cpu_count()}-core CPU"):
+    for path in monitor_report(args.results, args.dest, *_provenance()):
         print(f"wrote {path}")
     return 0
 

@@ -63,6 +63,12 @@ def cases(tasks: list[str], kinds: list[str], seeds: list[int], mus: list[int], 
     return [Case(p, t, k, s, m) for p in policies for t in tasks for k in kinds for m in mus for s in seeds]
 
 
+def unperturbed_episodes(todo: list[Case]) -> set[tuple]:
+    """The distinct unperturbed episodes `todo` needs (`run_suite` runs each once: the kinds
+    share them, and "noise" shares the trained checkpoint's)."""
+    return {(c.policy == "early", c.task, c.seed, c.mu) for c in todo}
+
+
 def case_row(report: dict, case: Case, step: int, band: float) -> dict:
     """The suite's figures for one analysed case (`StabilityReport.to_dict()`)."""
     s = report["summary"]

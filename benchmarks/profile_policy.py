@@ -15,8 +15,10 @@ weights in NHWC too, so its convolutions run NHWC in both policies), "bf16" (aut
 `--policy.use_amp=true` gives in lerobot-train and lerobot-eval), "compile" (`torch.compile` of
 the whole model, in place; stages are not split there, hooks would break its graphs),
 "frozen_stem" (Viper only: the pretrained configuration's backbone, conv1 + layer1 frozen and
-FrozenBatchNorm2d, random weights since nothing is downloaded; ACT always uses FrozenBatchNorm2d).
-Usage:
+FrozenBatchNorm2d, random weights since nothing is downloaded; ACT always uses FrozenBatchNorm2d),
+"token_pool2" (Viper only: `image_token_pool=2`, 2x2 layer4 cells averaged into one image token).
+Variants combine with "+" ("compile+token_pool2"); ACT runs a combination without its Viper-only
+parts (or not at all where nothing is left). Usage:
 
     .venv/bin/python benchmarks/profile_policy.py [--presets state camera paper] [--variants fp32 bf16] \\
         [--out benchmarks/results/profile.json]
@@ -59,9 +61,9 @@ PRESETS = {
     "camera": ((96, 128), 16, SMALL, SMALL_ACT),
     "paper": ((480, 640), 2, {}, {}),
 }
-VARIANTS = ("fp32", "nchw", "channels_last", "bf16", "compile", "frozen_stem")
-VIPER_ONLY = ("nchw", "frozen_stem")
-IMAGE_ONLY = ("nchw", "channels_last", "frozen_stem")  # backbone variants: nothing to vary without images
+VARIANTS = ("fp32", "nchw", "channels_last", "bf16", "compile", "frozen_stem", "token_pool2")
+VIPER_ONLY = ("nchw", "frozen_stem", "token_pool2")
+IMAGE_ONLY = ("nchw", "channels_last", "frozen_stem", "token_pool2")  # nothing to vary without images
 ENV_DIM = 7
 
 
@@ -74,13 +76,32 @@ def features(image):
     return inputs, {ACTION: PolicyFeature(FeatureType.ACTION, (14,))}
 
 
+def variant_type(text: str) -> str:
+    """argparse type of --variants: one of VARIANTS, or several joined by "+"."""
+    unknown = [part for part in text.split("+") if part not in VARIANTS]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown variant {unknown[0]!r} in {text!r}; valid: {VARIANTS}, joined by '+'")
+    return text
+
+
+def variant_for(kind: str, image, variant: str) -> str | None:
+    """The variant as `kind` runs it: without the parts that do not apply to it (Viper-only
+    parts for ACT, image parts for the state track); None if nothing of it applies."""
+    parts = [p for p in variant.split("+") if not (image is None and p in IMAGE_ONLY)
+             and not (kind == "act" and p in VIPER_ONLY)]
+    return "+".join(parts) if parts else None
+
+
 def make(kind, image, overrides, variant="fp32"):
     inputs, outputs = features(image)
+    parts = variant.split("+")
     if kind == "viper":
         cfg = ViperConfig(input_features=inputs, output_features=outputs, device="cpu", **overrides)
-        if variant == "frozen_stem":  # what pretrained weights select (refused without them: set after validation)
+        if "frozen_stem" in parts:  # what pretrained weights select (refused without them: set after validation)
             cfg.freeze_backbone_stem, cfg.backbone_norm = True, "frozen_batch_norm"
-        cfg.backbone_channels_last = variant != "nchw"
+        if "token_pool2" in parts:
+            cfg.image_token_pool = 2
+        cfg.backbone_channels_last = "nchw" not in parts
         return ViperPolicy(cfg)
     return ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device="cpu",
                                pretrained_backbone_weights=None, **overrides))
@@ -127,15 +148,16 @@ def watch_policy(policy, stages: Stages) -> None:
 
 
 def precision(variant):
-    return torch.autocast("cpu", dtype=torch.bfloat16) if variant == "bf16" else contextlib.nullcontext()
+    return torch.autocast("cpu", dtype=torch.bfloat16) if "bf16" in variant.split("+") else contextlib.nullcontext()
 
 
 def apply_variant(policy, variant, stages):
     """channels_last: the backbone's weights in NHWC (its convolutions then run NHWC); compile:
     torch.compile of the model in place (state-dict keys unchanged)."""
-    if variant == "channels_last":
+    parts = variant.split("+")
+    if "channels_last" in parts:
         policy.model.backbone.to(memory_format=torch.channels_last)
-    if variant == "compile":
+    if "compile" in parts:
         policy.model.compile()
     else:
         watch_policy(policy, stages)
@@ -234,7 +256,8 @@ def dataset_for(preset, image, tmp):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), type=variant_type,
+                    help=f"any of {VARIANTS}, or several joined by '+'")
     ap.add_argument("--train-repeats", type=int, default=3)
     ap.add_argument("--infer-steps", type=int, default=20)
     ap.add_argument("--data-batches", type=int, default=5)
@@ -249,10 +272,11 @@ def main():
             for kind, kw in (("viper", viper_kw), ("act", act_kw)):
                 torch.manual_seed(0)
                 data = data_seconds_per_batch(root, make(kind, image, kw), batch_size, args.data_batches)
-                for variant in args.variants:
-                    if (image is None and variant in IMAGE_ONLY) or (
-                            kind == "act" and variant in VIPER_ONLY):
+                done = set()
+                for variant in (variant_for(kind, image, v) for v in args.variants):
+                    if variant is None or variant in done:
                         continue
+                    done.add(variant)
                     torch.manual_seed(0)
                     policy, stages = make(kind, image, kw, variant), Stages()
                     apply_variant(policy, variant, stages)

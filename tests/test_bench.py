@@ -10,7 +10,7 @@ from lerobot_policy_viper.bench import grid as grid_mod
 from lerobot_policy_viper.bench.cli import main
 from lerobot_policy_viper.bench.grid import POLICIES, Cell, PolicySpec, Track, grid
 from lerobot_policy_viper.bench.report import write_report
-from lerobot_policy_viper.bench.runner import Training, best_lrs, evaluate, finished_cells, run_cell
+from lerobot_policy_viper.bench.runner import Training, best_lrs, evaluate, finished_cells, run_cell, stage_counts
 from lerobot_policy_viper.bench.stats import overlap, wilson
 
 
@@ -67,11 +67,13 @@ def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path, capsys):
     assert not (tmp_path / "results.jsonl").exists()
 
 
-def _row(task, policy, pct, track="state", lr=None, mode="default", seed=0):
+def _row(task, policy, pct, track="state", lr=None, mode="default", seed=0, stages=True):
     k = round(pct / 2)
     evals = [{"mode": mode, "mark_min": m, "step": 100 * m, "train_min": m, "successes": k // (1 + (m == 10)),
               "episodes": 50, "success_pct": 2.0 * (k // (1 + (m == 10))), "wilson95_pct": wilson(k // (1 + (m == 10)), 50),
               "avg_max_reward": 2.0, "eval_wall_s": 1} for m in (10, 20)]
+    for e in evals if stages else ():  # failures: 2 reached nothing, 2 stage 1, one each stage 2 and 3
+        e["stage_counts"] = [50 - e["successes"] - 4, 2, 1, 1, e["successes"]]
     return {"cell": Cell(task, policy, track, seed, lr, 10 if lr else None).key, "task": task, "policy": policy,
             "track": track, "seed": seed, "lr": lr, "lr_from_search": None, "budget_min": 20, "train_steps": 2000,
             "train_s": 1200, "s_per_step": 0.6, "samples_per_s": 53.3, "policy_type": policy, "evals": evals,
@@ -80,7 +82,7 @@ def _row(task, policy, pct, track="state", lr=None, mode="default", seed=0):
 
 def test_report_from_the_results_file_alone(tmp_path):
     rows = [_row("TransferCube-v0", "viper", 88), _row("TransferCube-v0", "act", 20, mode="chunk"),
-            _row("TransferCube-v0", "act", 84, mode="ensemble"), _row("TransferCube-v0", "dp", 10),
+            _row("TransferCube-v0", "act", 84, mode="ensemble"), _row("TransferCube-v0", "dp", 10, stages=False),
             _row("TransferCube-v0", "viper-actions-only", 70),
             _row("TransferCube-v0", "viper", 40, lr=3e-4), _row("TransferCube-v0", "viper", 60, lr=1e-4)]
     rows[0]["lr_from_search"] = 3e-4
@@ -94,6 +96,10 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert "Viper 88% vs act (ensemble) 84%: no measurable difference" in report
     assert "Table II layout" in report and "viper-actions-only (default) | 70%" in report
     assert "| viper | 0.0003 | 40%" in report
+    # How far the episodes got: the share reaching each reward stage, named by the task.
+    assert "| policy (mode) | 1: right gripper on the cube | 2: cube lifted by the right arm |" in report
+    assert "| viper (default) | 96% | 92% | 90% | 88% |" in report and "| act (ensemble) | 92% | 88% | 86% | 84% |" in report
+    assert "| dp (default) | " not in report.split("How far the episodes got")[1].split("##")[0]  # no stage counts
     # The configurations, relative to the project, and where the cells ran.
     assert "- **act**, state: `--policy.type=act --policy.pretrained_backbone_weights=null" in report
     assert "--config_path=configs/viper_cpu_state.json" in report and str(grid_mod.CONFIGS) not in report
@@ -102,6 +108,11 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert "| 7: TransferCube-v0/state/viper/seed0, " in report and "| not recorded | not recorded | test |" in report
     png = (tmp_path / "out" / "curve_TransferCube-v0_state.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_stage_counts_read_lerobot_evals_per_episode_max_rewards():
+    info = {"per_task": [{"metrics": {"max_rewards": [4.0, 2.0, 0.0, 4.0]}}, {"metrics": {"max_rewards": [3.0]}}]}
+    assert stage_counts(info) == [1, 0, 1, 1, 2]
 
 
 @pytest.mark.slow
@@ -117,6 +128,7 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
     row = run_cell(tmp_path, cell, results, "test", demos=2, episodes=2, eval_batch=2)
     assert [(e["mode"], e["mark_min"]) for e in row["evals"]] == [("mu1", 0.15), ("mu4", 0.15), ("mu1", 0.3), ("mu4", 0.3)]
     assert all(e["episodes"] == 2 and 0 <= e["success_pct"] <= 100 for e in row["evals"])
+    assert all(sum(e["stage_counts"]) == 2 and e["stage_counts"][-1] == e["successes"] for e in row["evals"])
     assert row["train_s"] >= 0.3 * 60 * 0.5 and row["s_per_step"] > 0 and row["policy_type"] == "viper"
     assert "CPU cores" in row["machine"] and row["note"] == "test"
     assert finished_cells(results) == {cell.key}

@@ -2,14 +2,15 @@
 
 Table I layout: one row per policy and inference mode, per task the success % at the track's
 budget with its Wilson 95% interval, then ms per action, parameters, train s/step and samples/s.
-Table II layout: Viper's ablations. Per task and track a success-versus-training-time PNG.
+Table II layout: Viper's ablations. Per task and track, how far the episodes got (the share that
+reached each reward stage) and a success-versus-training-time PNG.
 """
 
 import json
 from collections import defaultdict
 from pathlib import Path
 
-from ..tasks.tasks import TASKS
+from ..tasks.tasks import TASKS, get_task
 from .grid import ABLATIONS, ATTRIBUTION, BASELINES, COMMON, CONFIGS, POLICIES
 from .stats import overlap
 
@@ -84,6 +85,26 @@ def comparisons(rows: list[dict], track: str) -> list[str]:
     return out
 
 
+def stages(rows: list[dict], track: str) -> list[str]:
+    """Per task, the share of episodes that reached at least each reward stage at the budget, per
+    policy and mode (evaluations that recorded `stage_counts`): where the failures stop."""
+    out = []
+    for task in TASKS:
+        names = get_task(task).STAGES
+        lines = []
+        for r in (r for r in rows if r["task"] == task and r["track"] == track and r["lr"] is None):
+            for mode in sorted({e["mode"] for e in r["evals"]}):
+                counts = final_eval(r, mode).get("stage_counts")
+                if counts:
+                    reached = [sum(counts[k:]) / sum(counts) for k in range(1, len(counts))]
+                    lines.append(f"| {r['policy']} ({mode}) | " + " | ".join(f"{x:.0%}" for x in reached) + " |")
+        if lines:
+            out += [f"{task}: episodes that reached at least each reward stage.", "",
+                    "| policy (mode) | " + " | ".join(f"{k}: {n}" for k, n in enumerate(names, 1)) + " |",
+                    "|---|" + "---|" * len(names), *lines, ""]
+    return out
+
+
 def curves(rows: list[dict], dest: Path) -> list[Path]:
     """Per task and track: success versus training wall-clock, every policy and mode."""
     import matplotlib
@@ -153,6 +174,9 @@ def write_report(results: Path, dest: Path, timing_file: Path | None = None) -> 
         t = table(rows, track, BASELINES, timing)
         if t:
             parts += [f"## Table I layout, {track} track", "", t, "", *comparisons(rows, track), ""]
+            reached = stages(rows, track)
+            if reached:
+                parts += [f"### How far the episodes got, {track} track", "", *reached]
     for title, policies in (("Table II layout (ablations), state track", ("viper", *ABLATIONS)),
                             ("Attribution (each ingredient switched alone), state track", ("viper", *ATTRIBUTION))):
         t = table(rows, "state", policies, timing) if any(r["policy"] in policies[1:] for r in rows) else ""

@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+from ..tasks.tasks import MAX_REWARD
 from .grid import DEMOS, EVAL_EPISODES, EVAL_SEED, Cell
 from .stats import wilson
 
@@ -130,14 +131,26 @@ def evaluate(out: Path, cell: Cell, training: Training, data: Path, log, episode
                       f"--env.obs_type={cell.track_spec.obs_type}", f"--env.recording={data}",
                       f"--eval.n_episodes={episodes}", f"--eval.batch_size={batch_size}",
                       "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={dest}"], log)
-            agg = json.loads(info_file.read_text())["overall"]
+            info = json.loads(info_file.read_text())
+            agg = info["overall"]
             n = agg["n_episodes"]
             k = round(agg["pc_success"] * n / 100)
             rows.append({"mode": mode, "mark_min": mark, "step": step,
                          "train_min": round(training.times[str(step)] / 60, 2), "successes": k, "episodes": n,
                          "success_pct": round(100 * k / n, 1), "wilson95_pct": wilson(k, n),
-                         "avg_max_reward": agg.get("avg_max_reward"), "eval_wall_s": round(time.perf_counter() - start)})
+                         "avg_max_reward": agg.get("avg_max_reward"), "stage_counts": stage_counts(info),
+                         "eval_wall_s": round(time.perf_counter() - start)})
     return rows
+
+
+def stage_counts(info: dict) -> list[int]:
+    """Episodes per highest reward stage reached (index 0..MAX_REWARD; the last is success), from
+    `eval_info.json`'s per-episode max rewards: how far the failed episodes got."""
+    counts = [0] * (MAX_REWARD + 1)
+    for task in info["per_task"]:
+        for reward in task["metrics"]["max_rewards"]:
+            counts[int(reward)] += 1
+    return counts
 
 
 def finished_cells(results: Path) -> set[str]:

@@ -7,6 +7,7 @@ the blue one (or inside the container) and be released.
 """
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -24,8 +25,10 @@ UPRIGHT = (1.0, 0.0, 0.0, 0.0)
 
 @dataclass(frozen=True)
 class Task:
-    """One task: its scene, its objects (free bodies in qpos order) and their (x, y) ranges."""
+    """One task: its scene, its objects (free bodies in qpos order) and their (x, y) ranges.
+    `STAGES[k - 1]` says what reward k means (the highest stage is success)."""
 
+    STAGES: ClassVar[tuple[str, ...]] = ()
     name: str
     description: str
     scene: SceneSource
@@ -53,6 +56,9 @@ def touching(contacts: set[frozenset[str]], group_a, group_b) -> bool:
 
 
 class TransferCube(Task):
+    STAGES = ("right gripper on the cube", "cube lifted by the right arm", "left gripper on the cube",
+              "cube held off the table by the left arm")
+
     def reward(self, sim):
         c = sim.contacts()
         left, right = touching(c, "red_box", ALOHA_FINGER[LEFT]), touching(c, "red_box", ALOHA_FINGER[RIGHT])
@@ -62,6 +68,7 @@ class TransferCube(Task):
 
 
 class Insertion(Task):
+    STAGES = ("peg and socket both grasped", "both lifted", "peg touches the socket in the air", "peg inserted")
     SOCKET = ("socket-1", "socket-2", "socket-3", "socket-4")
 
     def reward(self, sim):
@@ -74,6 +81,8 @@ class Insertion(Task):
 
 
 class StackCube(Task):
+    STAGES = ("a cube grasped", "red cube lifted", "red cube on the blue one", "stacked and released")
+
     def reward(self, sim):
         c = sim.contacts()
         red_held, blue_held = touching(c, "red_box", FINGERS[RIGHT]), touching(c, "blue_box", FINGERS[LEFT])
@@ -95,6 +104,7 @@ class StackCube(Task):
 
 
 class CubeStorage(Task):
+    STAGES = ("cube or container grasped", "cube lifted", "cube in the container", "released on its floor")
     CONTAINER = ("container_floor", "container_wall_px", "container_wall_nx", "container_wall_py",
                  "container_wall_ny")
 

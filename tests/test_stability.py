@@ -284,7 +284,7 @@ def _report(v, nominal, step_of_perturbation=3):
 
     v = np.asarray(v, float)
     pert = perturbation_summary(v, step_of_perturbation, len(v), band=0.5, window=40)
-    return {"steps": [{"step": i, "V_N": float(x), "V_N_nominal": float(n), "l": 0.1 * float(x)}
+    return {"steps": [{"step": i, "V_N": float(x), "V_N_nominal": None if n is None else float(n), "l": 0.1 * float(x)}
                       for i, (x, n) in enumerate(zip(v, nominal, strict=True))],
             "summary": {"perturbations": [pert.__dict__], "success": False, "nominal_success": True, "replans": len(v),
                         "alignment": "none", "pairing": "nmpc", "alpha_percentiles": {"50": 0.3}}}
@@ -310,7 +310,25 @@ def test_suite_case_figures_from_a_report():
     summary = summarise([row, rising | {"seed": 100_001, "key": "x"}])
     assert summary[0]["rose"] == 2 and summary[0]["reentered"] == 1
     table = markdown(summary, "TransferCube-v0")
-    assert "| trained | push | 1 | 2/2 |" in table
+    assert "| trained | push | 1 | 2/2 | 3.00 (1.00) | 2/2 | 1/2 |" in table
+
+
+def test_a_rise_is_judged_against_the_unperturbed_episode_and_the_bounded_region():
+    """A peak inside the bounded region never left it (re-entry 0, not the peak's distance: the
+    suite's first run counted that as a re-entry after 10-50 steps), and a rise no larger than the
+    unperturbed episode's own at the same re-plans is no rise."""
+    from lerobot_policy_viper.stability.suite import Case, case_row, summarise
+
+    case = Case("trained", "TransferCube-v0", "push", 100_000, 1)
+    v = [1.0, 1.0, 1.0, 1.1, 1.2, 1.4, 1.3, 1.2, 1.0]
+    wobble = case_row(_report(v, [1.0] * len(v)), case, step=3, band=0.5)
+    assert not wobble["left"] and wobble["reentry_replans"] == 0 and wobble["rose"]
+    same_as_unperturbed = case_row(_report(v, [1.0, 1.0, 1.0, 1.0, 1.5, 1.2, 1.1, 1.0, 1.0]), case, step=3, band=0.5)
+    assert same_as_unperturbed["nominal_rise_ratio"] == pytest.approx(1.5) and not same_as_unperturbed["rose"]
+    ended = case_row(_report(v, [1.0, 1.0, 1.0] + [None] * 6), case, step=3, band=0.5)  # unperturbed run succeeded
+    assert ended["nominal_rise_ratio"] is None and ended["rose"]
+    s = summarise([wobble, same_as_unperturbed | {"seed": 1, "key": "y"}])[0]
+    assert (s["rose"], s["left"], s["reentered"], s["reentry_steps_median"]) == (1, 0, 0, None)
 
 
 @pytest.mark.slow

@@ -154,8 +154,11 @@ def main(argv: list[str] | None = None) -> int:
                 if p["at"] is None:
                     print(f"  {p['kind']}@{p['step']}: not applied, {p['note']}")
                     continue
+                region = ("never left the bounded region" if not p["left_region"] else
+                          "not back in the bounded region" if p["reentry_steps"] is None else
+                          f"back in the bounded region after {p['reentry_steps']} re-plans")
                 print(f"  {p['kind']}@{p['step']}: V_N {p['v_before']:.3f} -> peak {p['v_peak']:.3f} -> "
-                      f"{p['v_min_after']:.3f}, back in the bounded region after {p['reentry_steps']} re-plans")
+                      f"{p['v_min_after']:.3f}, {region}")
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "report.json").write_text(json.dumps(reports if len(reports) > 1 else reports[0], indent=2))
         plot_stability(reports, args.out / "stability.png")

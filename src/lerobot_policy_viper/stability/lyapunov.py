@@ -78,7 +78,9 @@ class Perturbed:
     v_min_after: float  # min of V_N from the peak to the end of the segment
     decrease: float  # v_peak - v_min_after
     monotone_steps: int  # re-plans of uninterrupted decrease right after the peak
+    left_region: bool  # the peak is outside the bounded region (else V_N never left it in the window)
     reentry_steps: int | None  # re-plans from the perturbation until V_N is back in the bounded region
+    # (0 if it never left it; None if it left and did not come back before the segment's end)
 
 
 def segments(starts: list[int], length: int) -> list[int]:
@@ -89,13 +91,18 @@ def segments(starts: list[int], length: int) -> list[int]:
 
 def perturbation_summary(v: np.ndarray, at: int, end: int, band: float, window: int) -> Perturbed:
     """Bounded region after a perturbation: V_N <= (1 + band) * V_N just before it, i.e. back to
-    the level the closed loop had before it was disturbed."""
+    the level the closed loop had before it was disturbed. V_N left it iff its peak over the
+    `window` re-plans after the perturbation is outside; re-entry is the first re-plan after the
+    peak that is inside again."""
     v_before = float(v[max(at - 1, 0)])
     peak = at + int(np.argmax(v[at : min(end, at + window)]))
     after = v[peak:end]
     drops = np.diff(after) < 0
     monotone = int(np.argmin(drops)) if not drops.all() else len(drops)
-    inside = np.nonzero(after <= (1 + band) * v_before)[0]
+    bound = (1 + band) * v_before
+    left = bool(v[peak] > bound)
+    inside = np.nonzero(after <= bound)[0]
+    reentry = (int(peak - at + inside[0]) if inside.size else None) if left else 0
     return Perturbed(at=at, peak=peak, v_before=v_before, v_peak=float(v[peak]), v_min_after=float(after.min()),
-                     decrease=float(v[peak] - after.min()), monotone_steps=monotone,
-                     reentry_steps=int(peak - at + inside[0]) if inside.size else None)
+                     decrease=float(v[peak] - after.min()), monotone_steps=monotone, left_region=left,
+                     reentry_steps=reentry)

@@ -8,9 +8,12 @@ checkpoint whose executed actions are uniform noise from the perturbation on). E
 case is appended to a JSONL results file, so an interrupted suite resumes where it stopped.
 
 Per case (from `analysis.analyse`, reference time = episode step, NMPC pairing unless asked):
-- rose: V_N's peak within `window` re-plans after the perturbation exceeds V_N just before it;
-- re-plans (and steps) from the perturbation until V_N is back in the bounded region
-  V_N <= (1 + band) V_N(before);
+- rise ratio: V_N's peak within `WINDOW` re-plans after the perturbation over V_N just before
+  it; the same ratio of the unperturbed episode at the same re-plans (V_N fluctuates without any
+  perturbation, so a peak above the level before proves nothing by itself); rose: the perturbed
+  ratio exceeds the unperturbed one (exceeds 1 where the unperturbed episode has already ended);
+- left: the peak is outside the bounded region V_N <= (1 + band) V_N(before); re-plans (and
+  steps) from the perturbation until V_N is back in it (0 if it never left);
 - the fraction of re-plans in the falling interval (the peak to the re-entry, or to the end of
   the episode if V_N never re-enters) at which eq. 10 holds, for alpha = 0.1 and 0.5;
 - alpha(n) percentiles over the episode; success with and without the perturbation.
@@ -29,6 +32,7 @@ from .lyapunov import decrease_holds
 POLICIES = ("trained", "early", "noise")
 ALPHAS = (0.1, 0.5)
 TRACE = (-20, 120)  # steps around the perturbation kept for the figures
+WINDOW = 40  # re-plans after the perturbation in which V_N's peak is looked for
 
 
 def perturbation(kind: str, step: int) -> Perturbation:
@@ -90,10 +94,21 @@ def case_row(report: dict, case: Case, step: int, band: float) -> dict:
     end = min(len(v), at + reentry + 1) if reentry is not None else len(v)
     falling = {str(a): (float(decrease_holds(v[peak:end], l0[peak:end], a).mean()) if end - peak > 1 else None)
                for a in ALPHAS}
-    return row | {"applied": True, "v_before": pert["v_before"], "v_peak": pert["v_peak"],
-                  "rose": pert["v_peak"] > pert["v_before"], "rise_ratio": pert["v_peak"] / max(pert["v_before"], 1e-9),
-                  "reentry_replans": reentry, "reentry_steps": None if reentry is None else reentry * case.mu,
+    rise = pert["v_peak"] / max(pert["v_before"], 1e-9)
+    nominal_rise = rise_ratio(nominal, at)
+    return row | {"applied": True, "v_before": pert["v_before"], "v_peak": pert["v_peak"], "rise_ratio": rise,
+                  "nominal_rise_ratio": nominal_rise, "rose": rise > (1.0 if nominal_rise is None else nominal_rise),
+                  "left": pert["left_region"], "reentry_replans": reentry,
+                  "reentry_steps": None if reentry is None else reentry * case.mu,
                   "falling_replans": end - peak, "eq10_falling": falling}
+
+
+def rise_ratio(v: np.ndarray, at: int) -> float | None:
+    """max V_N over re-plans at..at+WINDOW-1 over V_N at re-plan at - 1, NaN-free; None if the
+    episode (the unperturbed one ends sooner when it succeeds) has no value there."""
+    before, after = v[max(at - 1, 0)], v[at:at + WINDOW]
+    after = after[np.isfinite(after)]
+    return float(after.max() / max(before, 1e-9)) if np.isfinite(before) and after.size else None
 
 
 def finished(results: Path) -> set[str]:
@@ -117,7 +132,7 @@ def run_suite(checkpoints: dict[str, str], datasets: dict[str, str], results: Pa
     for i, case in enumerate(todo, 1):
         ckpt = early[case.task] if case.policy == "early" else checkpoints[case.task]
         report = analyse(ckpt, case.task, datasets[case.task], [perturbation(case.kind, step)], seed=case.seed,
-                         alpha=0.5, max_steps=max_steps, band=band, mu=case.mu,
+                         alpha=0.5, max_steps=max_steps, window=WINDOW, band=band, mu=case.mu,
                          noise_after_perturbation=case.policy == "noise", nominal_cache=nominal).to_dict()
         row = case_row(report, case, step, band) | {"checkpoint": str(ckpt), "note": note}
         with open(results, "a") as f:
@@ -145,13 +160,15 @@ def summarise(rows: list[dict]) -> list[dict]:
     out = []
     for (task, policy, kind, mu), rs in sorted(groups.items()):
         applied = [r for r in rs if r.get("applied")]
+        left = [r for r in applied if r["left"]]
         alpha50 = [r["alpha_percentiles"].get("50", r["alpha_percentiles"].get(50)) for r in rs if r["alpha_percentiles"]]
         out.append({
             "task": task, "policy": policy, "kind": kind, "mu": mu, "seeds": len(rs), "applied": len(applied),
             "rose": sum(bool(r["rose"]) for r in applied),
             "rise_ratio_median": _median([r["rise_ratio"] for r in applied]),
-            "reentered": sum(r["reentry_replans"] is not None for r in applied),
-            "reentry_steps_median": _median([r["reentry_steps"] for r in applied]),
+            "nominal_rise_ratio_median": _median([r["nominal_rise_ratio"] for r in applied]),
+            "left": len(left), "reentered": sum(r["reentry_replans"] is not None for r in left),
+            "reentry_steps_median": _median([r["reentry_steps"] for r in left]),
             "eq10_falling_median": {a: _median([r["eq10_falling"][a] for r in applied]) for a in map(str, ALPHAS)},
             "alpha_median_of_medians": _median(alpha50),
             "success": sum(bool(r["success"]) for r in rs), "nominal_success": sum(bool(r["nominal_success"]) for r in rs),
@@ -160,15 +177,17 @@ def summarise(rows: list[dict]) -> list[dict]:
 
 
 def markdown(summary: list[dict], task: str) -> str:
-    head = ("| policy | perturbation | mu | V_N rose | median peak / before | back in bounded region | median steps to re-entry "
+    head = ("| policy | perturbation | mu | V_N rose more than unperturbed | median peak / before, perturbed (unperturbed) "
+            "| left the bounded region | back in it | median steps to re-entry "
             "| eq. 10 in falling interval, alpha 0.1 / 0.5 (median) | median alpha(n) | success perturbed / unperturbed |\n"
-            "|---|---|---|---|---|---|---|---|---|---|\n")
+            "|---|---|---|---|---|---|---|---|---|---|---|\n")
     lines = []
     for s in (s for s in summary if s["task"] == task):
         eq = s["eq10_falling_median"]
         lines.append(
             f"| {s['policy']} | {s['kind']} | {s['mu']} | {s['rose']}/{s['applied']} | {_fmt(s['rise_ratio_median'])} "
-            f"| {s['reentered']}/{s['applied']} | {_fmt(s['reentry_steps_median'], '.0f')} "
+            f"({_fmt(s['nominal_rise_ratio_median'])}) | {s['left']}/{s['applied']} | {s['reentered']}/{s['left']} "
+            f"| {_fmt(s['reentry_steps_median'], '.0f')} "
             f"| {_fmt(eq['0.1'], '.0%')} / {_fmt(eq['0.5'], '.0%')} | {_fmt(s['alpha_median_of_medians'])} "
             f"| {s['success']}/{s['seeds']} / {s['nominal_success']}/{s['seeds']} |")
     return head + "\n".join(lines) + "\n"

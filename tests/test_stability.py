@@ -378,7 +378,7 @@ def test_issue_10_driver_plans_from_the_bench_cells_and_names_what_is_missing(tm
 
 # ------------------------------------------------------------------------------ the monitor as a predictor
 def test_alarm_rules_and_their_scores():
-    from lerobot_policy_viper.stability.monitor_eval import first_alarm, score
+    from lerobot_policy_viper.stability.monitor_eval import first_alarm, score, score_elapsed
 
     calm = [1.0, 1.1, 1.0, 1.1, 1.0] * 6
     climb = [1.0] * 20 + [1.2, 1.5, 2.0, 3.0, 4.5, 6.0]
@@ -392,6 +392,9 @@ def test_alarm_rules_and_their_scores():
     s = score(rows, patience=3, tau=1.0)
     assert (s.alarms, s.precision, s.recall, s.false_alarm_rate) == (2, 0.5, 0.5, 0.5)
     assert s.median_lead_steps == 300 - 122
+    # The baseline without V_N: episodes still running at step 250 are the two failures and one success.
+    e = score_elapsed(rows, 250)
+    assert (e.alarms, e.precision, e.recall, e.false_alarm_rate, e.median_lead_steps) == (3, 2 / 3, 1.0, 0.5, 100)
 
 
 @pytest.mark.slow
@@ -405,5 +408,5 @@ def test_monitor_cli_records_episodes_and_reports(trained, tmp_path):
     assert [(r["kind"], r["seed"]) for r in rows] == [("none", 100000), ("none", 100001), ("push", 100000), ("push", 100001)]
     assert all(len(r["v_n"]) == len(r["plan_steps"]) > 10 for r in rows)
     text = (dest / "README.md").read_text()
-    assert "4 episodes" in text and "| 3 | 2.0 |" in text
+    assert "4 episodes" in text and "| 3 | 2.0 |" in text and "| 100 | " in text  # the elapsed-time baseline
     assert (dest / "monitor_roc.png").read_bytes()[:4] == b"\x89PNG"

@@ -13,7 +13,10 @@ re-plans. Over the episodes:
 - lead: steps from the first alarm to the end of a failed episode (how early the warning is).
 
 Alarms after a success cannot happen (the episode ends there), so an alarm always precedes the
-outcome it is scored against.
+outcome it is scored against. That also favours any rule that fires late: a failed episode runs
+to the step limit, a successful one stops early, so "the episode is still running at step T"
+predicts failure by itself. The report scores that rule (`elapsed`, no V_N at all) beside the
+monitor's: the monitor is useful only where it does better than elapsed time.
 """
 
 import json
@@ -31,6 +34,7 @@ from .suite import perturbation
 
 PATIENCES = (2, 3, 5, 8)
 THRESHOLDS = (1.0, 1.5, 2.0, 3.0, 5.0)
+ELAPSED_STEPS = (100, 150, 200, 250, 300, 350)  # the baseline rule: alarm if the episode runs past step T
 BASELINE = 20  # re-plans whose median V_N is the episode's baseline
 
 
@@ -101,18 +105,31 @@ class RuleScore:
 
 
 def score(rows: list[dict], patience: int, tau: float) -> RuleScore:
+    """The monitor's rule (patience, tau) over the episodes."""
+    def alarm_step(r):
+        i = first_alarm(np.asarray(r["v_n"]), patience, tau)
+        return None if i is None else r["plan_steps"][i]
+    return _score(rows, alarm_step, patience, tau)
+
+
+def score_elapsed(rows: list[dict], steps: int) -> RuleScore:
+    """The baseline without V_N: alarm at step `steps` in every episode that is still running."""
+    return _score(rows, lambda r: steps if r["steps"] > steps else None, 0, float(steps))
+
+
+def _score(rows: list[dict], alarm_step, patience: int, tau: float) -> RuleScore:
     tp = fp = 0
     leads = []
     failures = sum(not r["success"] for r in rows)
     for r in rows:
-        i = first_alarm(np.asarray(r["v_n"]), patience, tau)
-        if i is None:
+        t = alarm_step(r)
+        if t is None:
             continue
         if r["success"]:
             fp += 1
         else:
             tp += 1
-            leads.append(r["steps"] - r["plan_steps"][i])
+            leads.append(r["steps"] - t)
     successes = len(rows) - failures
     return RuleScore(patience, tau, tp / (tp + fp) if tp + fp else None, tp / failures if failures else None,
                      fp / successes if successes else None, float(np.median(leads)) if leads else None,
@@ -127,6 +144,7 @@ def write_report(results: Path, dest: Path, command: str = "", machine: str = ""
 
     rows = [json.loads(line) for line in results.read_text().splitlines()]
     scores = [score(rows, p, t) for p in PATIENCES for t in THRESHOLDS]
+    elapsed = [score_elapsed(rows, t) for t in ELAPSED_STEPS]
     dest.mkdir(parents=True, exist_ok=True)
     fmt = lambda x, s=".2f": "-" if x is None else format(x, s)  # noqa: E731
     kinds = sorted({r["kind"] for r in rows})
@@ -139,6 +157,13 @@ def write_report(results: Path, dest: Path, command: str = "", machine: str = ""
     for s in scores:
         lines.append(f"| {s.patience} | {s.tau} | {s.alarms} | {fmt(s.precision)} | {fmt(s.recall)} "
                      f"| {fmt(s.false_alarm_rate)} | {fmt(s.median_lead_steps, '.0f')} |\n")
+    lines.append("\nThe baseline without V_N (alarm if the episode is still running at step T; failed episodes "
+                 "run to the step limit, successful ones stop early):\n\n"
+                 "| T (steps) | alarms | precision | recall | false-alarm rate | median lead (steps) |\n"
+                 "|---|---|---|---|---|---|\n")
+    for s in elapsed:
+        lines.append(f"| {s.tau:.0f} | {s.alarms} | {fmt(s.precision)} | {fmt(s.recall)} "
+                     f"| {fmt(s.false_alarm_rate)} | {fmt(s.median_lead_steps, '.0f')} |\n")
     lines.append("\n![ROC](monitor_roc.png)\n")
     fig, ax = plt.subplots(figsize=(4.5, 4))
     for p in PATIENCES:
@@ -146,6 +171,9 @@ def write_report(results: Path, dest: Path, command: str = "", machine: str = ""
                and s.false_alarm_rate is not None]
         if pts:
             ax.plot(*zip(*sorted(pts), strict=True), marker="o", label=f"patience {p}")
+    pts = [(s.false_alarm_rate, s.recall) for s in elapsed if s.recall is not None and s.false_alarm_rate is not None]
+    if pts:
+        ax.plot(*zip(*sorted(pts), strict=True), color="black", ls="--", marker="x", label="elapsed time (no V_N)")
     ax.plot([0, 1], [0, 1], color="grey", ls=":", lw=1, label="chance")
     ax.set_xlabel("false-alarm rate (successful episodes with an alarm)")
     ax.set_ylabel("recall (failed episodes with an alarm)")
@@ -157,5 +185,6 @@ def write_report(results: Path, dest: Path, command: str = "", machine: str = ""
     fig.savefig(dest / "monitor_roc.png", dpi=110)
     plt.close(fig)
     (dest / "README.md").write_text("".join(lines))
-    (dest / "scores.json").write_text(json.dumps([s.__dict__ for s in scores], indent=1))
+    (dest / "scores.json").write_text(json.dumps({"monitor": [s.__dict__ for s in scores],
+                                                  "elapsed": [s.__dict__ for s in elapsed]}, indent=1))
     return [dest / "README.md", dest / "scores.json", dest / "monitor_roc.png"]

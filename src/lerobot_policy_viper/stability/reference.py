@@ -30,7 +30,9 @@ class Demonstrations:
 
     @classmethod
     def load(cls, root: str | Path, repo_id: str = "local/viper_aloha") -> "Demonstrations":
-        ds = LeRobotDataset(repo_id, root=root)
+        # Numeric columns only: naming the video backend keeps LeRobot from probing torchcodec
+        # (a multi-line traceback per load where its FFmpeg libraries are missing) for nothing.
+        ds = LeRobotDataset(repo_id, root=root, video_backend="pyav")
         cols = {k: np.stack(ds.hf_dataset[k]) for k in (OBS_STATE, ACTION, OBS_ENV_STATE)}
         episodes = np.asarray(ds.hf_dataset["episode_index"])
         split = [np.nonzero(episodes == e)[0] for e in np.unique(episodes)]

@@ -85,17 +85,17 @@ def main(argv: list[str] | None = None) -> int:
     ready = {task: pair for task, pair in found.items() if pair is not None}
     if not ready:
         return 2
-    suite = [BIN / "viper-stability", "suite", "--policies", "trained", "early", "noise", "--seeds", str(args.seeds),
+    from lerobot_policy_viper.stability.suite import KINDS, POLICIES, cases, finished, held_out_seeds, unperturbed_episodes
+
+    suite = [BIN / "viper-stability", "suite", "--policies", *POLICIES, "--seeds", str(args.seeds),
              "--mu", *map(str, args.mu), "--results", args.suite_results, "--dest", args.suite_results.parent,
              "--note", args.note]
     lr = best_lrs(args.bench_results).get("viper")  # the bench cells' learning rate (the lr search's choice)
     for task, (ckpt, data) in ready.items():
         early = early_checkpoint(task, data, lr, args.dry_run)
         suite += ["--checkpoint", f"{task}={ckpt}", "--dataset", f"{task}={data}", "--early-checkpoint", f"{task}={early}"]
-    from lerobot_policy_viper.stability.suite import KINDS, cases, finished, unperturbed_episodes
-
-    todo = [c for c in cases(list(ready), list(KINDS), list(range(100_000, 100_000 + args.seeds)), args.mu,
-                             ["trained", "early", "noise"]) if c.key not in finished(args.suite_results)]
+    todo = [c for c in cases(list(ready), list(KINDS), held_out_seeds(args.seeds), args.mu, list(POLICIES))
+            if c.key not in finished(args.suite_results)]
     print(f"suite: {len(todo)} cases to run ({len(todo) + len(unperturbed_episodes(todo))} episodes with the "
           "unperturbed ones) "
           f"on {', '.join(ready)}", flush=True)

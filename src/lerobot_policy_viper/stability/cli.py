@@ -26,7 +26,7 @@ from .layers import layer_pca_figure
 from .plots import plot_stability
 from .monitor_eval import record_episodes
 from .monitor_eval import write_report as monitor_report
-from .suite import POLICIES, run_suite, write_report
+from .suite import POLICIES, held_out_seeds, run_suite, write_report
 
 
 def parser() -> argparse.ArgumentParser:
@@ -95,11 +95,6 @@ def _per_task(pairs: list[str], flag: str) -> dict[str, str]:
     return out
 
 
-def _seeds(n: int) -> list[int]:
-    """The held-out evaluation seeds 100000.. (the benchmark's)."""
-    return list(range(100_000, 100_000 + n))
-
-
 def _provenance() -> tuple[str, str]:
     """(this command line, this machine) for the reports."""
     return "viper-stability " + shlex.join(sys.argv[1:]), f"{platform.machine()} {os.cpu_count()}-core CPU"
@@ -111,7 +106,7 @@ def suite(args) -> int:
         if not checkpoints:
             raise ValueError("--checkpoint TASK=PATH is required (repeat per task).")
         run_suite(checkpoints, _per_task(args.dataset, "--dataset"), args.results, args.kinds,
-                  _seeds(args.seeds), args.mu, args.policies,
+                  held_out_seeds(args.seeds), args.mu, args.policies,
                   early=_per_task(args.early_checkpoint, "--early-checkpoint"), step=args.step, max_steps=args.steps,
                   note=args.note, log=lambda line: print(line, flush=True))
     for path in write_report(args.results, args.dest, *_provenance()):
@@ -122,7 +117,7 @@ def suite(args) -> int:
 def monitor(args) -> int:
     get_task(args.task)
     if not args.report_only:
-        record_episodes(args.checkpoint, args.task, args.dataset, _seeds(args.seeds),
+        record_episodes(args.checkpoint, args.task, args.dataset, held_out_seeds(args.seeds),
                         args.kinds, args.step, args.results, max_steps=args.steps, note=args.note,
                         log=lambda line: print(line, flush=True))
     for path in monitor_report(args.results, args.dest, *_provenance()):

@@ -113,7 +113,8 @@ def score(rows: list[dict], patience: int, tau: float) -> RuleScore:
 
 
 def score_elapsed(rows: list[dict], steps: int) -> RuleScore:
-    """The baseline without V_N: alarm at step `steps` in every episode that is still running."""
+    """The baseline without V_N: alarm at step `steps` in every episode that is still running
+    (scored as a RuleScore with patience 0 and tau = `steps`)."""
     return _score(rows, lambda r: steps if r["steps"] > steps else None, 0, float(steps))
 
 

@@ -33,6 +33,11 @@ POLICIES = ("trained", "early", "noise")
 ALPHAS = (0.1, 0.5)
 TRACE = (-20, 120)  # steps around the perturbation kept for the figures
 WINDOW = 40  # re-plans after the perturbation in which V_N's peak is looked for
+FIRST_SEED = 100_000  # the held-out evaluation seeds (the benchmark's)
+
+
+def held_out_seeds(n: int) -> list[int]:
+    return list(range(FIRST_SEED, FIRST_SEED + n))
 
 
 def perturbation(kind: str, step: int) -> Perturbation:
@@ -94,8 +99,7 @@ def case_row(report: dict, case: Case, step: int, band: float) -> dict:
     end = min(len(v), at + reentry + 1) if reentry is not None else len(v)
     falling = {str(a): (float(decrease_holds(v[peak:end], l0[peak:end], a).mean()) if end - peak > 1 else None)
                for a in ALPHAS}
-    rise = pert["v_peak"] / max(pert["v_before"], 1e-9)
-    nominal_rise = rise_ratio(nominal, at)
+    rise, nominal_rise = rise_ratio(v, at), rise_ratio(nominal, at)
     return row | {"applied": True, "v_before": pert["v_before"], "v_peak": pert["v_peak"], "rise_ratio": rise,
                   "nominal_rise_ratio": nominal_rise, "rose": rise > (1.0 if nominal_rise is None else nominal_rise),
                   "left": pert["left_region"], "reentry_replans": reentry,

@@ -56,6 +56,10 @@ def test_grids_cover_the_issue_and_share_cells_once():
     assert attribution == {"viper-actions-only", "viper-one-extero-frame", "viper-proprio-1", "viper-chunked",
                            "viper-cosine"}
     assert "--policy.proprio_input_steps=1" in Cell("TransferCube-v0", "viper-proprio-1", "state").train_flags()
+    replanning = grid("replanning")  # inference-only: evaluates each task's trained Viper at mu = 5 and 50
+    assert {(c.task, c.policy) for c in replanning} == {(t, p) for t in grid_mod.TASKS for p in ("viper-mu5", "viper-chunked")}
+    assert all(c.train_key == Cell(c.task, "viper", "state").key for c in replanning)
+    assert POLICIES["viper-mu5"].eval_modes == {"mu5": ("--policy.n_action_steps=5",)}
     with pytest.raises(ValueError, match="Unknown grid 'nope'"):
         grid("nope")
 
@@ -83,7 +87,7 @@ def _row(task, policy, pct, track="state", lr=None, mode="default", seed=0, stag
 def test_report_from_the_results_file_alone(tmp_path):
     rows = [_row("TransferCube-v0", "viper", 88), _row("TransferCube-v0", "act", 20, mode="chunk"),
             _row("TransferCube-v0", "act", 84, mode="ensemble"), _row("TransferCube-v0", "dp", 10, stages=False),
-            _row("TransferCube-v0", "viper-actions-only", 70),
+            _row("TransferCube-v0", "viper-actions-only", 70), _row("TransferCube-v0", "viper-mu5", 40, mode="mu5"),
             _row("TransferCube-v0", "viper", 40, lr=3e-4), _row("TransferCube-v0", "viper", 60, lr=1e-4)]
     rows[0]["lr_from_search"] = 3e-4
     results = tmp_path / "results.jsonl"
@@ -96,6 +100,12 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert "Viper 88% vs act (ensemble) 84%: no measurable difference" in report
     assert "Table II layout" in report and "viper-actions-only (default) | 70%" in report
     assert "| viper | 0.0003 | 40%" in report
+    # Viper's variants are compared with it in their own sections, not with the baselines.
+    table1 = report.split("## Table II")[0]
+    assert "viper-actions-only" not in table1 and "viper-mu5" not in table1
+    replanning = report.split("## Re-planning interval, state track")[1].split("\n## ")[0]
+    assert "| viper-mu5 (mu5) | 40% [28, 54]" in replanning and "| viper (default) | 88%" in replanning
+    assert "Viper 88% vs viper-mu5 (mu5) 40%: Viper better" in replanning and "act (" not in replanning
     # How far the episodes got: the share reaching each reward stage, named by the task.
     assert "| policy (mode) | 1: right gripper on the cube | 2: cube lifted by the right arm |" in report
     assert "| viper (default) | 96% | 92% | 90% | 88% |" in report and "| act (ensemble) | 92% | 88% | 86% | 84% |" in report
@@ -105,7 +115,7 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert "--config_path=configs/viper_cpu_state.json" in report and str(grid_mod.CONFIGS) not in report
     assert "`; evaluated default: as trained. Learning rate from the search: 0.0003." in report
     assert "evaluated chunk: as trained; mu1: --policy.n_action_steps=1; ensemble:" in report
-    assert "| 7: TransferCube-v0/state/viper/seed0, " in report and "| not recorded | not recorded | test |" in report
+    assert "| 8: TransferCube-v0/state/viper/seed0, " in report and "| not recorded | not recorded | test |" in report
     png = (tmp_path / "out" / "curve_TransferCube-v0_state.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -5,7 +5,7 @@
     viper-bench timing --out outputs/bench                          # ms per action, one process
     viper-bench report --out outputs/bench --dest benchmarks/results/bench
 
-Grids: lr-search, state, camera, ablations, attribution, all (see `bench/grid.py`).
+Grids: lr-search, state, camera, ablations, attribution, replanning, all (see `bench/grid.py`).
 """
 
 import argparse

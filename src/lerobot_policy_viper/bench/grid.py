@@ -110,6 +110,8 @@ POLICIES: dict[str, PolicySpec] = {
                                step_headroom=1.0),
     "viper-chunked": PolicySpec("viper-chunked", _VIPER, eval_modes={"mu50": ("--policy.n_action_steps=50",)},
                                 s_per_step={"state": 0.9}, trains_as="viper"),
+    "viper-mu5": PolicySpec("viper-mu5", _VIPER, eval_modes={"mu5": ("--policy.n_action_steps=5",)},
+                            s_per_step={"state": 0.9}, trains_as="viper"),
 }
 
 
@@ -176,12 +178,15 @@ ABLATIONS = ("viper-actions-only", "viper-horizon1", "viper-no-soft-constraints"
 # Each of Viper's ingredients switched alone: state prediction, the exteroceptive history (one frame),
 # the proprio history (the current state only), mu = 1 re-planning (chunked: mu = 50), the lr schedule.
 ATTRIBUTION = ("viper-actions-only", "viper-one-extero-frame", "viper-proprio-1", "viper-chunked", "viper-cosine")
+# The re-planning interval: Viper's trained model executed mu = 5 (the paper's Fig. 6) and mu = 50 (a whole
+# chunk, as ACT by default) actions per plan instead of mu = 1, on every task.
+REPLANNING = ("viper-mu5", "viper-chunked")
 LR_VALUES = (3e-5, 1e-4, 3e-4)
 LR_SEARCH_MIN = 10  # short runs
 
 
 def grid(name: str, seeds: int = 1) -> list[Cell]:
-    """The named grid: "lr-search", "state", "camera", "ablations", "attribution", or "all"."""
+    """The named grid: "lr-search", "state", "camera", "ablations", "attribution", "replanning", or "all"."""
     tasks = list(TASKS)
     grids = {
         "lr-search": [Cell("TransferCube-v0", p, "state", 0, lr, LR_SEARCH_MIN) for p in BASELINES for lr in LR_VALUES],
@@ -191,9 +196,10 @@ def grid(name: str, seeds: int = 1) -> list[Cell]:
         "ablations": [Cell(t, p, "state", s) for t in ("TransferCube-v0", "Insertion-v0") for p in ABLATIONS
                       for s in range(seeds)],
         "attribution": [Cell("TransferCube-v0", p, "state", s) for p in ATTRIBUTION for s in range(seeds)],
+        "replanning": [Cell(t, p, "state", s) for t in tasks for p in REPLANNING for s in range(seeds)],
     }
     if name == "all":
-        cells = [c for g in ("lr-search", "state", "ablations", "attribution", "camera") for c in grids[g]]
+        cells = [c for g in ("lr-search", "state", "ablations", "attribution", "replanning", "camera") for c in grids[g]]
         return list(dict.fromkeys(cells))  # a cell shared by two studies runs once
     if name not in grids:
         raise ValueError(f"Unknown grid {name!r}; valid: {sorted(grids) + ['all']}.")

@@ -11,7 +11,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from ..tasks.tasks import TASKS, get_task
-from .grid import ABLATIONS, ATTRIBUTION, BASELINES, COMMON, CONFIGS, POLICIES
+from .grid import ABLATIONS, ATTRIBUTION, BASELINES, COMMON, CONFIGS, POLICIES, REPLANNING
 from .stats import overlap
 
 
@@ -63,8 +63,8 @@ def _mean(values: list[float]) -> str:
     return f"{sum(values) / len(values):.2f}" if values else "-"
 
 
-def comparisons(rows: list[dict], track: str) -> list[str]:
-    """Plain statements: Viper against every other policy and mode, per task, at the budget."""
+def comparisons(rows: list[dict], track: str, against: tuple[str, ...] = BASELINES) -> list[str]:
+    """Plain statements: Viper against every mode of the policies `against`, per task, at the budget."""
     out = []
     for task in TASKS:
         viper = [r for r in rows if r["task"] == task and r["track"] == track and r["policy"] == "viper" and r["lr"] is None]
@@ -72,7 +72,8 @@ def comparisons(rows: list[dict], track: str) -> list[str]:
             continue
         v = final_eval(viper[0], viper[0]["evals"][0]["mode"])
         for r in rows:
-            if r["task"] != task or r["track"] != track or r["policy"] in ("viper",) or r["lr"] is not None:
+            if r["task"] != task or r["track"] != track or r["policy"] not in against or r["policy"] == "viper" \
+                    or r["lr"] is not None:
                 continue
             for mode in sorted({e["mode"] for e in r["evals"]}):
                 o = final_eval(r, mode)
@@ -85,14 +86,15 @@ def comparisons(rows: list[dict], track: str) -> list[str]:
     return out
 
 
-def stages(rows: list[dict], track: str) -> list[str]:
+def stages(rows: list[dict], track: str, policies: tuple[str, ...] = BASELINES) -> list[str]:
     """Per task, the share of episodes that reached at least each reward stage at the budget, per
     policy and mode (evaluations that recorded `stage_counts`): where the failures stop."""
     out = []
     for task in TASKS:
         names = get_task(task).STAGES
         lines = []
-        for r in (r for r in rows if r["task"] == task and r["track"] == track and r["lr"] is None):
+        for r in (r for r in rows if r["task"] == task and r["track"] == track and r["lr"] is None
+                  and r["policy"] in policies):
             for mode in sorted({e["mode"] for e in r["evals"]}):
                 counts = final_eval(r, mode).get("stage_counts")
                 if counts:
@@ -182,6 +184,11 @@ def write_report(results: Path, dest: Path, timing_file: Path | None = None) -> 
         t = table(rows, "state", policies, timing) if any(r["policy"] in policies[1:] for r in rows) else ""
         if t:
             parts += [f"## {title}", "", t, ""]
+    if any(r["policy"] in REPLANNING for r in rows):
+        policies = ("viper", *REPLANNING)
+        parts += ["## Re-planning interval, state track", "", "One trained Viper model per task, executing mu = 1 "
+                  "(viper), 5 or 50 of its predicted actions per plan.", "", table(rows, "state", policies, timing), "",
+                  *comparisons(rows, "state", REPLANNING), "", *stages(rows, "state", policies)]
     parts += configurations(rows)
     lr_rows = [r for r in rows if r["lr"] is not None]
     if lr_rows:

@@ -313,6 +313,24 @@ def test_suite_case_figures_from_a_report():
     assert "| trained | push | 1 | 2/2 | 3.00 (1.00) | 2/2 | 1/2 |" in table
 
 
+def test_unperturbed_episodes_kept_on_disk_survive_a_restart_and_follow_the_weights(tmp_path):
+    from lerobot_policy_viper.stability.suite import NominalStore
+
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    (ckpt / "model.safetensors").write_bytes(b"weights")
+    key = (str(ckpt), "TransferCube-v0", 100_000, 1, 400, 5, "none", "nmpc")
+    costs = np.arange(12.0).reshape(3, 4)
+    NominalStore(tmp_path / "nominal")[key] = ([0, 1, 2], costs, True)
+    again = NominalStore(tmp_path / "nominal")  # a new process
+    assert key in again and (*key[:3], 5, *key[4:]) not in again
+    steps, loaded, success = again[key]
+    assert steps == [0, 1, 2] and success is True and np.array_equal(loaded, costs)
+    assert [p.name.endswith(".tmp.npz") for p in (tmp_path / "nominal").iterdir()] == [False]
+    (ckpt / "model.safetensors").write_bytes(b"retrained")  # new weights at the same path: a new episode
+    assert key not in again
+
+
 def test_a_rise_is_judged_against_the_unperturbed_episode_and_the_bounded_region():
     """A peak inside the bounded region never left it (re-entry 0, not the peak's distance: the
     suite's first run counted that as a re-entry after 10-50 steps), and a rise no larger than the
@@ -338,8 +356,9 @@ def test_suite_cli_runs_resumes_and_reports(trained, tmp_path):
     cmd = [BIN / "viper-stability", "suite", "--checkpoint", f"TransferCube-v0={ckpt}",
            "--dataset", f"TransferCube-v0={data}", "--early-checkpoint", f"TransferCube-v0={ckpt}",
            "--policies", "trained", "noise", "early", "--kinds", "push", "gripper", "--seeds", "1", "--mu", "1",
-           "--step", "15", "--steps", "40", "--results", results, "--dest", dest]
+           "--step", "15", "--steps", "40", "--results", results, "--dest", dest, "--nominal-cache", tmp_path / "nominal"]
     run(cmd)
+    assert len(list((tmp_path / "nominal").glob("*.npz"))) == 2  # unperturbed: trained (shared by noise), early
     rows = [json.loads(line) for line in results.read_text().splitlines()]
     assert sorted(r["key"] for r in rows) == sorted(
         f"{p}/TransferCube-v0/{k}/seed100000/mu1" for p in ("trained", "noise", "early") for k in ("push", "gripper"))

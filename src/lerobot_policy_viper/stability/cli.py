@@ -62,6 +62,8 @@ def parser() -> argparse.ArgumentParser:
     su.add_argument("--steps", type=int, default=EPISODE_STEPS, help="episode length")
     su.add_argument("--results", type=Path, default=Path("outputs/stability_suite/results.jsonl"))
     su.add_argument("--dest", type=Path, default=Path("benchmarks/results/stability_suite"))
+    su.add_argument("--nominal-cache", type=Path, default=Path("outputs/stability_suite/nominal"),
+                    help="folder keeping the unperturbed episodes for a resumed run (delete after changing the analysis)")
     su.add_argument("--report-only", action="store_true", help="write the tables and figures from --results")
     su.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     mo = sub.add_parser("monitor", help="the runtime monitor as a failure predictor: precision, recall, ROC")
@@ -108,7 +110,7 @@ def suite(args) -> int:
         run_suite(checkpoints, _per_task(args.dataset, "--dataset"), args.results, args.kinds,
                   held_out_seeds(args.seeds), args.mu, args.policies,
                   early=_per_task(args.early_checkpoint, "--early-checkpoint"), step=args.step, max_steps=args.steps,
-                  note=args.note, log=lambda line: print(line, flush=True))
+                  note=args.note, log=lambda line: print(line, flush=True), nominal_dir=args.nominal_cache)
     for path in write_report(args.results, args.dest, *_provenance()):
         print(f"wrote {path}")
     return 0

@@ -19,7 +19,9 @@ Per case (from `analysis.analyse`, reference time = episode step, NMPC pairing u
 - alpha(n) percentiles over the episode; success with and without the perturbation.
 """
 
+import hashlib
 import json
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -115,6 +117,39 @@ def rise_ratio(v: np.ndarray, at: int) -> float | None:
     return float(after.max() / max(before, 1e-9)) if np.isfinite(before) and after.size else None
 
 
+class NominalStore:
+    """`analyse`'s `nominal_cache` on disk: one .npz per unperturbed episode, so that a resumed suite
+    does not run again the unperturbed episodes it ran before the interruption.
+
+    A file is named by a hash of the cache key and of the checkpoint's weights file (size and
+    modification time): a checkpoint trained again at the same path gets new episodes. Files are
+    written to a temporary name and renamed, so an interruption leaves no partial file. Delete the
+    folder after changing how episodes are run or scored."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+
+    def _path(self, key: tuple) -> Path:
+        weights = Path(key[0]) / "model.safetensors"
+        stamp = (weights.stat().st_size, weights.stat().st_mtime_ns) if weights.is_file() else None
+        return self.folder / (hashlib.sha1(repr((key, stamp)).encode()).hexdigest()[:20] + ".npz")
+
+    def __contains__(self, key: tuple) -> bool:
+        return self._path(key).is_file()
+
+    def __getitem__(self, key: tuple) -> tuple[list[int], np.ndarray, bool]:
+        with np.load(self._path(key)) as f:
+            return f["steps"].tolist(), f["costs"], bool(f["success"])
+
+    def __setitem__(self, key: tuple, value: tuple[list[int], np.ndarray, bool]) -> None:
+        steps, costs, success = value
+        path = self._path(key)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+        np.savez(tmp, steps=np.asarray(steps), costs=costs, success=success, key=repr(key))
+        tmp.replace(path)
+
+
 def finished(results: Path) -> set[str]:
     return {json.loads(line)["key"] for line in results.read_text().splitlines()} if results.is_file() else set()
 
@@ -122,8 +157,9 @@ def finished(results: Path) -> set[str]:
 def run_suite(checkpoints: dict[str, str], datasets: dict[str, str], results: Path, kinds: list[str],
               seeds: list[int], mus: list[int], policies: list[str], early: dict[str, str] | None = None,
               step: int = 120, band: float = 0.5, max_steps: int = EPISODE_STEPS, note: str = "",
-              log=print) -> Path:
-    """Run every case not yet in `results` (JSONL, appended case by case)."""
+              log=print, nominal_dir: Path | None = None) -> Path:
+    """Run every case not yet in `results` (JSONL, appended case by case); `nominal_dir` keeps the
+    unperturbed episodes on disk (`NominalStore`) for the next run, else they live in memory."""
     missing = [t for t in checkpoints if t not in datasets]
     if missing:
         raise ValueError(f"No dataset given for tasks {missing} (needed for the reference).")
@@ -132,7 +168,8 @@ def run_suite(checkpoints: dict[str, str], datasets: dict[str, str], results: Pa
     done = finished(results)
     results.parent.mkdir(parents=True, exist_ok=True)
     todo = [c for c in cases(list(checkpoints), kinds, seeds, mus, policies) if c.key not in done]
-    nominal: dict = {}  # unperturbed episodes, shared by the kinds and by "trained" and "noise"
+    # unperturbed episodes, shared by the kinds and by "trained" and "noise"
+    nominal = NominalStore(nominal_dir) if nominal_dir is not None else {}
     for i, case in enumerate(todo, 1):
         ckpt = early[case.task] if case.policy == "early" else checkpoints[case.task]
         report = analyse(ckpt, case.task, datasets[case.task], [perturbation(case.kind, step)], seed=case.seed,

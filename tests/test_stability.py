@@ -331,6 +331,23 @@ def test_unperturbed_episodes_kept_on_disk_survive_a_restart_and_follow_the_weig
     assert key not in again
 
 
+def test_suite_report_pools_the_controls_beside_the_trained_policy_and_says_what_shared_the_machine(tmp_path):
+    from lerobot_policy_viper.stability.suite import Case, case_row, write_report
+
+    v = [1.0, 1.0, 1.0, 3.0, 2.7, 2.43, 2.19, 1.97, 1.77, 1.59, 1.43, 1.29, 1.16]
+    rows = [case_row(_report(v, [1.0] * len(v)), Case(policy, task, "push", 100_000, 1), step=3, band=0.5)
+            | {"note": note} for policy, task, note in (("trained", "TransferCube-v0", "quiet"),
+                                                        ("noise", "TransferCube-v0", "quiet"),
+                                                        ("trained", "Insertion-v0", "beside a test run"))]
+    results = tmp_path / "suite.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    text = (tmp_path / "report" / "README.md").read_text() if write_report(results, tmp_path / "report") else ""
+    pooled = text.split("pooled over 2 tasks")[1].split("\n## ")[0]
+    lines = [line for line in pooled.splitlines() if line.startswith("| noise") or line.startswith("| trained")]
+    assert [line.split(" | ")[:4] for line in lines] == [["| noise", "push", "1", "1/1"], ["| trained", "push", "1", "2/2"]]
+    assert "- 2 cases: quiet\n- 1 cases: beside a test run" in text.split("## What shared the machine")[1]
+
+
 def test_a_rise_is_judged_against_the_unperturbed_episode_and_the_bounded_region():
     """A peak inside the bounded region never left it (re-entry 0, not the peak's distance: the
     suite's first run counted that as a re-entry after 10-50 steps), and a rise no larger than the

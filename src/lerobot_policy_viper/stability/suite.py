@@ -32,6 +32,7 @@ from .analysis import KINDS, Perturbation, analyse
 from .lyapunov import decrease_holds
 
 POLICIES = ("trained", "early", "noise")
+ALL_TASKS = "all tasks"  # the task name of the pooled summary lines
 ALPHAS = (0.1, 0.5)
 TRACE = (-20, 120)  # steps around the perturbation kept for the figures
 WINDOW = 40  # re-plans after the perturbation in which V_N's peak is looked for
@@ -247,9 +248,18 @@ def write_report(results: Path, dest: Path, command: str = "", machine: str = ""
             f"V_N <= (1 + {rows[0]['band'] if rows else 0.5}) V_N(before), perturbation at step "
             f"{rows[0]['perturb_step'] if rows else '-'}. 'trained': the task's checkpoint; 'early': a control "
             "checkpoint; 'noise': the trained checkpoint with uniform-noise actions from the perturbation on.\n"]
-    for task in sorted({r["task"] for r in rows}):
+    tasks = sorted({r["task"] for r in rows})
+    pooled = sorted(summarise([r | {"task": ALL_TASKS} for r in rows]), key=lambda s: (s["kind"], s["mu"], s["policy"]))
+    text.append(f"\n## Trained policy against the controls, pooled over {len(tasks)} task{'s' * (len(tasks) != 1)}\n\n"
+                "A check that can fail: the controls ('early', 'noise') must look different from 'trained'.\n\n"
+                + markdown(pooled, ALL_TASKS))
+    for task in tasks:
         text.append(f"\n## {task}\n\n" + markdown(summary, task) + f"\n![{task}]({task}.png)\n")
         written.append(plot_suite([r for r in rows if r["task"] == task], dest / f"{task}.png", task))
+    notes: dict[str, int] = {}
+    for r in rows:
+        notes[r.get("note") or "not recorded"] = notes.get(r.get("note") or "not recorded", 0) + 1
+    text.append("\n## What shared the machine\n\n" + "".join(f"- {n} cases: {note}\n" for note, n in notes.items()))
     (dest / "README.md").write_text("".join(text))
     (dest / "summary.json").write_text(json.dumps(summary, indent=1))
     return [dest / "README.md", dest / "summary.json", *written]

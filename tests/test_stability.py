@@ -445,4 +445,5 @@ def test_monitor_cli_records_episodes_and_reports(trained, tmp_path):
     assert all(len(r["v_n"]) == len(r["plan_steps"]) > 10 for r in rows)
     text = (dest / "README.md").read_text()
     assert "4 episodes" in text and "| 3 | 2.0 |" in text and "| 100 | " in text  # the elapsed-time baseline
+    assert "## What shared the machine\n\n- 4 episodes: nothing else running" in text
     assert (dest / "monitor_roc.png").read_bytes()[:4] == b"\x89PNG"

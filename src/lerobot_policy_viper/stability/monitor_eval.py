@@ -30,7 +30,7 @@ from ..tasks.constants import EPISODE_STEPS
 from ..tasks.recording import Recording
 from .analysis import load_viper
 from .monitor import StabilityMonitor
-from .suite import perturbation
+from .suite import perturbation, shared_machine
 
 PATIENCES = (2, 3, 5, 8)
 THRESHOLDS = (1.0, 1.5, 2.0, 3.0, 5.0)
@@ -166,6 +166,7 @@ def write_report(results: Path, dest: Path, command: str = "", machine: str = ""
         lines.append(f"| {s.tau:.0f} | {s.alarms} | {fmt(s.precision)} | {fmt(s.recall)} "
                      f"| {fmt(s.false_alarm_rate)} | {fmt(s.median_lead_steps, '.0f')} |\n")
     lines.append("\n![ROC](monitor_roc.png)\n")
+    lines.append(shared_machine(rows, "episodes"))
     fig, ax = plt.subplots(figsize=(4.5, 4))
     for p in PATIENCES:
         pts = [(s.false_alarm_rate, s.recall) for s in scores if s.patience == p and s.recall is not None

@@ -235,6 +235,15 @@ def markdown(summary: list[dict], task: str) -> str:
     return head + "\n".join(lines) + "\n"
 
 
+def shared_machine(rows: list[dict], what: str) -> str:
+    """A report section: the rows' recorded notes (what else ran on the machine), with their counts."""
+    notes: dict[str, int] = {}
+    for r in rows:
+        note = r.get("note") or "not recorded"
+        notes[note] = notes.get(note, 0) + 1
+    return "\n## What shared the machine\n\n" + "".join(f"- {n} {what}: {note}\n" for note, n in notes.items())
+
+
 def write_report(results: Path, dest: Path, command: str = "", machine: str = "") -> list[Path]:
     """Tables (README.md, summary.json) and one figure per task into `dest`, from `results` alone."""
     from .plots import plot_suite
@@ -256,10 +265,7 @@ def write_report(results: Path, dest: Path, command: str = "", machine: str = ""
     for task in tasks:
         text.append(f"\n## {task}\n\n" + markdown(summary, task) + f"\n![{task}]({task}.png)\n")
         written.append(plot_suite([r for r in rows if r["task"] == task], dest / f"{task}.png", task))
-    notes: dict[str, int] = {}
-    for r in rows:
-        notes[r.get("note") or "not recorded"] = notes.get(r.get("note") or "not recorded", 0) + 1
-    text.append("\n## What shared the machine\n\n" + "".join(f"- {n} cases: {note}\n" for note, n in notes.items()))
+    text.append(shared_machine(rows, "cases"))
     (dest / "README.md").write_text("".join(text))
     (dest / "summary.json").write_text(json.dumps(summary, indent=1))
     return [dest / "README.md", dest / "summary.json", *written]

@@ -421,6 +421,11 @@ def test_alarm_rules_and_their_scores():
     assert first_alarm(np.array(calm), patience=2, tau=1.0) is None  # never two rises in a row
     assert first_alarm(np.array(climb), patience=3, tau=1.0) == 22
     assert first_alarm(np.array(climb), patience=3, tau=2.5) == 23  # V_N must also exceed 2.5 x baseline
+    assert first_alarm(np.array(climb), patience=3, tau=2.5, baseline="recent") == 23
+    drift = np.linspace(1.0, 4.0, 60)  # a slow rise: far above the episode's start, never 1.5 x its recent past
+    assert first_alarm(drift, patience=3, tau=1.5) == 25 and first_alarm(drift, patience=3, tau=1.5, baseline="recent") is None
+    with pytest.raises(ValueError, match="Unknown baseline 'mean'"):
+        first_alarm(drift, patience=3, tau=1.5, baseline="mean")
     rows = [{"v_n": climb, "success": False, "steps": 300, "plan_steps": list(range(100, 126))},
             {"v_n": calm, "success": True, "steps": 200, "plan_steps": list(range(30))},
             {"v_n": climb, "success": True, "steps": 260, "plan_steps": list(range(26))},
@@ -431,6 +436,7 @@ def test_alarm_rules_and_their_scores():
     # The baseline without V_N: episodes still running at step 250 are the two failures and one success.
     e = score_elapsed(rows, 250)
     assert (e.alarms, e.precision, e.recall, e.false_alarm_rate, e.median_lead_steps) == (3, 2 / 3, 1.0, 0.5, 100)
+    assert (s.baseline, e.baseline, score(rows, 3, 1.0, "recent").baseline) == ("start", "elapsed", "recent")
 
 
 @pytest.mark.slow
@@ -444,6 +450,7 @@ def test_monitor_cli_records_episodes_and_reports(trained, tmp_path):
     assert [(r["kind"], r["seed"]) for r in rows] == [("none", 100000), ("none", 100001), ("push", 100000), ("push", 100001)]
     assert all(len(r["v_n"]) == len(r["plan_steps"]) > 10 for r in rows)
     text = (dest / "README.md").read_text()
-    assert "4 episodes" in text and "| 3 | 2.0 |" in text and "| 100 | " in text  # the elapsed-time baseline
+    assert "4 episodes" in text and "| start | 3 | 2.0 |" in text and "| recent | 3 | 2.0 |" in text
+    assert "| 100 | " in text  # the elapsed-time baseline
     assert "## What shared the machine\n\n- 4 episodes: nothing else running" in text
     assert (dest / "monitor_roc.png").read_bytes()[:4] == b"\x89PNG"

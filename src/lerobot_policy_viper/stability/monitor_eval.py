@@ -3,9 +3,11 @@ not, then score alarm rules offline.
 
 Per episode the monitor (`StabilityMonitor`, plan consistency: each plan against the previous
 plan shifted by mu) gives V_N at every re-plan; the episode's outcome is success or failure.
-An alarm rule (patience p, threshold tau) fires at the first re-plan where V_N has grown over
-the last p re-plans and exceeds tau times the episode's median V_N over its first `baseline`
-re-plans. Over the episodes:
+An alarm rule (patience p, threshold tau, baseline) fires at the first re-plan where V_N has
+grown over the last p re-plans and exceeds tau times a baseline: "start", the episode's median
+V_N over its first `BASELINE` re-plans, or "recent", the median over the `BASELINE` re-plans just
+before (a rule that compares V_N with its own recent past; both are causal, so a robot could run
+them). Over the episodes:
 
 - precision: of the episodes with an alarm, the fraction that failed;
 - recall: of the failed episodes, the fraction with an alarm;
@@ -35,7 +37,8 @@ from .suite import perturbation, shared_machine
 PATIENCES = (2, 3, 5, 8)
 THRESHOLDS = (1.0, 1.5, 2.0, 3.0, 5.0)
 ELAPSED_STEPS = (100, 150, 200, 250, 300, 350)  # the baseline rule: alarm if the episode runs past step T
-BASELINE = 20  # re-plans whose median V_N is the episode's baseline
+BASELINE = 20  # re-plans whose median V_N is the baseline
+BASELINES = ("start", "recent")
 
 
 def record_episodes(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], step: int, results: Path,
@@ -78,15 +81,22 @@ def record_episodes(checkpoint, task: str, dataset, seeds: list[int], kinds: lis
     return results
 
 
-def first_alarm(v: np.ndarray, patience: int, tau: float, baseline: int = BASELINE) -> int | None:
-    """Index of the first re-plan at which the rule (patience, tau) fires, or None."""
+def first_alarm(v: np.ndarray, patience: int, tau: float, baseline: str = "start", window: int = BASELINE) -> int | None:
+    """Index of the first re-plan at which the rule (patience, tau, baseline) fires, or None.
+    "start": V_N over tau x its median over the first `window` re-plans; "recent": over tau x its
+    median over the `window` re-plans before (no alarm in the first `window` re-plans)."""
+    if baseline not in BASELINES:
+        raise ValueError(f"Unknown baseline {baseline!r}; valid: {BASELINES}.")
     if len(v) <= patience:
         return None
-    base = float(np.median(v[:baseline])) if len(v) else 0.0
+    start = float(np.median(v[:window]))
     rising = 0
     for i in range(1, len(v)):
         rising = rising + 1 if v[i] > v[i - 1] else 0
-        if rising >= patience and v[i] > tau * base:
+        if rising < patience or (baseline == "recent" and i < window):
+            continue
+        base = start if baseline == "start" else float(np.median(v[i - window:i]))
+        if v[i] > tau * base:
             return i
     return None
 
@@ -95,6 +105,7 @@ def first_alarm(v: np.ndarray, patience: int, tau: float, baseline: int = BASELI
 class RuleScore:
     patience: int
     tau: float
+    baseline: str
     precision: float | None
     recall: float | None
     false_alarm_rate: float | None
@@ -104,21 +115,21 @@ class RuleScore:
     successes: int
 
 
-def score(rows: list[dict], patience: int, tau: float) -> RuleScore:
-    """The monitor's rule (patience, tau) over the episodes."""
+def score(rows: list[dict], patience: int, tau: float, baseline: str = "start") -> RuleScore:
+    """The monitor's rule (patience, tau, baseline) over the episodes."""
     def alarm_step(r):
-        i = first_alarm(np.asarray(r["v_n"]), patience, tau)
+        i = first_alarm(np.asarray(r["v_n"]), patience, tau, baseline)
         return None if i is None else r["plan_steps"][i]
-    return _score(rows, alarm_step, patience, tau)
+    return _score(rows, alarm_step, patience, tau, baseline)
 
 
 def score_elapsed(rows: list[dict], steps: int) -> RuleScore:
     """The baseline without V_N: alarm at step `steps` in every episode that is still running
-    (scored as a RuleScore with patience 0 and tau = `steps`)."""
-    return _score(rows, lambda r: steps if r["steps"] > steps else None, 0, float(steps))
+    (scored as a RuleScore with patience 0, tau = `steps` and baseline "elapsed")."""
+    return _score(rows, lambda r: steps if r["steps"] > steps else None, 0, float(steps), "elapsed")
 
 
-def _score(rows: list[dict], alarm_step, patience: int, tau: float) -> RuleScore:
+def _score(rows: list[dict], alarm_step, patience: int, tau: float, baseline: str) -> RuleScore:
     tp = fp = 0
     leads = []
     failures = sum(not r["success"] for r in rows)
@@ -132,7 +143,7 @@ def _score(rows: list[dict], alarm_step, patience: int, tau: float) -> RuleScore
             tp += 1
             leads.append(r["steps"] - t)
     successes = len(rows) - failures
-    return RuleScore(patience, tau, tp / (tp + fp) if tp + fp else None, tp / failures if failures else None,
+    return RuleScore(patience, tau, baseline, tp / (tp + fp) if tp + fp else None, tp / failures if failures else None,
                      fp / successes if successes else None, float(np.median(leads)) if leads else None,
                      tp + fp, failures, successes)
 
@@ -144,7 +155,7 @@ def write_report(results: Path, dest: Path, command: str = "", machine: str = ""
     import matplotlib.pyplot as plt
 
     rows = [json.loads(line) for line in results.read_text().splitlines()]
-    scores = [score(rows, p, t) for p in PATIENCES for t in THRESHOLDS]
+    scores = [score(rows, p, t, b) for b in BASELINES for p in PATIENCES for t in THRESHOLDS]
     elapsed = [score_elapsed(rows, t) for t in ELAPSED_STEPS]
     dest.mkdir(parents=True, exist_ok=True)
     fmt = lambda x, s=".2f": "-" if x is None else format(x, s)  # noqa: E731
@@ -152,11 +163,12 @@ def write_report(results: Path, dest: Path, command: str = "", machine: str = ""
     lines = [f"# Runtime monitor as a failure predictor\n\nCommand: `{command}`\n\nMachine: {machine}\n\n",
              f"{len(rows)} episodes ({', '.join(f'{k}: {sum(r['kind'] == k for r in rows)}' for k in kinds)}), "
              f"{sum(not r['success'] for r in rows)} failures. Rule: alarm at the first re-plan where the monitor's "
-             f"V_N grew over `patience` re-plans and exceeds tau x its median over the first {BASELINE} re-plans.\n\n",
-             "| patience | tau | alarms | precision | recall | false-alarm rate | median lead (steps) |\n"
-             "|---|---|---|---|---|---|---|\n"]
+             f"V_N grew over `patience` re-plans and exceeds tau x a baseline: its median over the first {BASELINE} "
+             f"re-plans (start) or over the {BASELINE} re-plans before (recent).\n\n",
+             "| baseline | patience | tau | alarms | precision | recall | false-alarm rate | median lead (steps) |\n"
+             "|---|---|---|---|---|---|---|---|\n"]
     for s in scores:
-        lines.append(f"| {s.patience} | {s.tau} | {s.alarms} | {fmt(s.precision)} | {fmt(s.recall)} "
+        lines.append(f"| {s.baseline} | {s.patience} | {s.tau} | {s.alarms} | {fmt(s.precision)} | {fmt(s.recall)} "
                      f"| {fmt(s.false_alarm_rate)} | {fmt(s.median_lead_steps, '.0f')} |\n")
     lines.append("\nThe baseline without V_N (alarm if the episode is still running at step T; failed episodes "
                  "run to the step limit, successful ones stop early):\n\n"
@@ -167,12 +179,13 @@ def write_report(results: Path, dest: Path, command: str = "", machine: str = ""
                      f"| {fmt(s.false_alarm_rate)} | {fmt(s.median_lead_steps, '.0f')} |\n")
     lines.append("\n![ROC](monitor_roc.png)\n")
     lines.append(shared_machine(rows, "episodes"))
-    fig, ax = plt.subplots(figsize=(4.5, 4))
-    for p in PATIENCES:
-        pts = [(s.false_alarm_rate, s.recall) for s in scores if s.patience == p and s.recall is not None
-               and s.false_alarm_rate is not None]
-        if pts:
-            ax.plot(*zip(*sorted(pts), strict=True), marker="o", label=f"patience {p}")
+    fig, ax = plt.subplots(figsize=(5, 4.5))
+    for b, style in zip(BASELINES, ("-", "-."), strict=True):
+        for p in PATIENCES:
+            pts = [(s.false_alarm_rate, s.recall) for s in scores if s.baseline == b and s.patience == p
+                   and s.recall is not None and s.false_alarm_rate is not None]
+            if pts:
+                ax.plot(*zip(*sorted(pts), strict=True), ls=style, marker="o", ms=3, label=f"{b}, patience {p}")
     pts = [(s.false_alarm_rate, s.recall) for s in elapsed if s.recall is not None and s.false_alarm_rate is not None]
     if pts:
         ax.plot(*zip(*sorted(pts), strict=True), color="black", ls="--", marker="x", label="elapsed time (no V_N)")

@@ -375,7 +375,8 @@ def test_suite_cli_runs_resumes_and_reports(trained, tmp_path):
            "--policies", "trained", "noise", "early", "--kinds", "push", "gripper", "--seeds", "1", "--mu", "1",
            "--step", "15", "--steps", "40", "--results", results, "--dest", dest, "--nominal-cache", tmp_path / "nominal"]
     run(cmd)
-    assert len(list((tmp_path / "nominal").glob("*.npz"))) == 2  # unperturbed: trained (shared by noise), early
+    # one unperturbed episode on disk: "noise" shares the trained one's, and "early" is the same checkpoint here
+    assert len(list((tmp_path / "nominal").glob("*.npz"))) == 1
     rows = [json.loads(line) for line in results.read_text().splitlines()]
     assert sorted(r["key"] for r in rows) == sorted(
         f"{p}/TransferCube-v0/{k}/seed100000/mu1" for p in ("trained", "noise", "early") for k in ("push", "gripper"))

@@ -22,11 +22,13 @@ Per case (from `analysis.analyse`, reference time = episode step, NMPC pairing u
 import hashlib
 import json
 import os
+from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..bench.grid import EVAL_SEED
 from ..tasks.constants import EPISODE_STEPS
 from .analysis import KINDS, Perturbation, analyse
 from .lyapunov import decrease_holds
@@ -36,11 +38,11 @@ ALL_TASKS = "all tasks"  # the task name of the pooled summary lines
 ALPHAS = (0.1, 0.5)
 TRACE = (-20, 120)  # steps around the perturbation kept for the figures
 WINDOW = 40  # re-plans after the perturbation in which V_N's peak is looked for
-FIRST_SEED = 100_000  # the held-out evaluation seeds (the benchmark's)
 
 
 def held_out_seeds(n: int) -> list[int]:
-    return list(range(FIRST_SEED, FIRST_SEED + n))
+    """The benchmark's held-out evaluation seeds, EVAL_SEED onwards."""
+    return list(range(EVAL_SEED, EVAL_SEED + n))
 
 
 def perturbation(kind: str, step: int) -> Perturbation:
@@ -132,7 +134,8 @@ class NominalStore:
 
     def _path(self, key: tuple) -> Path:
         weights = Path(key[0]) / "model.safetensors"
-        stamp = (weights.stat().st_size, weights.stat().st_mtime_ns) if weights.is_file() else None
+        stat = weights.stat() if weights.is_file() else None
+        stamp = (stat.st_size, stat.st_mtime_ns) if stat else None
         return self.folder / (hashlib.sha1(repr((key, stamp)).encode()).hexdigest()[:20] + ".npz")
 
     def __contains__(self, key: tuple) -> bool:
@@ -237,10 +240,7 @@ def markdown(summary: list[dict], task: str) -> str:
 
 def shared_machine(rows: list[dict], what: str) -> str:
     """A report section: the rows' recorded notes (what else ran on the machine), with their counts."""
-    notes: dict[str, int] = {}
-    for r in rows:
-        note = r.get("note") or "not recorded"
-        notes[note] = notes.get(note, 0) + 1
+    notes = Counter(r.get("note") or "not recorded" for r in rows)
     return "\n## What shared the machine\n\n" + "".join(f"- {n} {what}: {note}\n" for note, n in notes.items())
 
 

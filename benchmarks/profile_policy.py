@@ -7,16 +7,21 @@ reader), backbone forward on the history frames, backbone forward on the target 
 no-grad eq. 5 references), transformer forward (Viper's self-attention stack; ACT's encoder,
 decoder and VAE encoder), the rest of the forward (tokenisers, heads, loss), backward, optimizer
 step. Inference stages (one `select_action` per control step at mu = 1, ACT one query per step):
-backbone, transformer, rest. Each variant (`--variants`) is measured for both policies:
-"fp32" as shipped (Viper trains its backbone on channels-last frames, `backbone_channels_last`;
-ACT NCHW), "nchw" (Viper only: `backbone_channels_last=False`, the code before that option, and
-the layout of every Viper row in results measured before it), "channels_last" (the backbone's
-weights in NHWC too, so its convolutions run NHWC in both policies), "bf16" (autocast, what
+backbone, transformer, rest, their sum "action", and "action_unhooked", the same calls timed
+again without the stage hooks: PyTorch runs `nn.TransformerEncoderLayer` on its fused fast path
+only when no hook is attached, so that is what a policy costs in lerobot-eval. Each variant (`--variants`) is measured for both policies:
+"fp32" as shipped (`backbone_channels_last`: Viper trains its backbone on channels-last frames
+and holds its weights channels-last in eval mode; ACT NCHW), "nchw" (Viper only:
+`backbone_channels_last=False`, the code before that option, and the layout of every Viper row
+in results measured before it), "channels_last" (the backbone's weights in NHWC in training too,
+so its convolutions run NHWC in both policies), "bf16" (autocast, what
 `--policy.use_amp=true` gives in lerobot-train and lerobot-eval), "compile" (`torch.compile` of
 the whole model, in place; stages are not split there, hooks would break its graphs),
 "frozen_stem" (Viper only: the pretrained configuration's backbone, conv1 + layer1 frozen and
 FrozenBatchNorm2d, random weights since nothing is downloaded; ACT always uses FrozenBatchNorm2d),
-"token_pool2" (Viper only: `image_token_pool=2`, 2x2 layer4 cells averaged into one image token).
+"token_pool2" (Viper only: `image_token_pool=2`, 2x2 layer4 cells averaged into one image token),
+"mha_fastpath" (Viper only: PyTorch's fused inference path of `nn.TransformerEncoderLayer` left on,
+as before `sdpa_attention`; it shows in "action_unhooked" only, hooks switch it off).
 Variants combine with "+" ("compile+token_pool2"); ACT runs a combination without its Viper-only
 parts (or not at all where nothing is left). Usage:
 
@@ -43,7 +48,7 @@ from lerobot.policies.act.modeling_act import ACTPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch.utils.flop_counter import FlopCounterMode
 
-from lerobot_policy_viper import window_cache
+from lerobot_policy_viper import modeling_viper, window_cache
 from lerobot_policy_viper.compat_lerobot import resolve_delta_timestamps
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.modeling_viper import ViperPolicy
@@ -61,10 +66,11 @@ PRESETS = {
     "camera": ((96, 128), 16, SMALL, SMALL_ACT),
     "paper": ((480, 640), 2, {}, {}),
 }
-VARIANTS = ("fp32", "nchw", "channels_last", "bf16", "compile", "frozen_stem", "token_pool2")
-VIPER_ONLY = ("nchw", "frozen_stem", "token_pool2")
+VARIANTS = ("fp32", "nchw", "channels_last", "bf16", "compile", "frozen_stem", "token_pool2", "mha_fastpath")
+VIPER_ONLY = ("nchw", "frozen_stem", "token_pool2", "mha_fastpath")
 IMAGE_ONLY = ("nchw", "channels_last", "frozen_stem", "token_pool2")  # nothing to vary without images
 ENV_DIM = 7
+SDPA_ATTENTION = modeling_viper.sdpa_attention
 
 
 def features(image):
@@ -114,6 +120,7 @@ class Stages:
     def __init__(self):
         self.seconds = defaultdict(float)
         self._start = {}
+        self._handles = []
 
     def watch(self, module, name):
         def pre(m, args):
@@ -123,8 +130,12 @@ class Stages:
             stage = name() if callable(name) else name
             self.seconds[stage] += time.perf_counter() - self._start.pop(id(m))
 
-        module.register_forward_pre_hook(pre)
-        module.register_forward_hook(post)
+        self._handles += [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
+
+    def remove(self) -> None:
+        for handle in self._handles:
+            handle.remove()
+        self._handles = []
 
     def take(self) -> dict:
         out, self.seconds = dict(self.seconds), defaultdict(float)
@@ -155,6 +166,7 @@ def apply_variant(policy, variant, stages):
     """channels_last: the backbone's weights in NHWC (its convolutions then run NHWC); compile:
     torch.compile of the model in place (state-dict keys unchanged)."""
     parts = variant.split("+")
+    modeling_viper.sdpa_attention = contextlib.nullcontext if "mha_fastpath" in parts else SDPA_ATTENTION
     if "channels_last" in parts:
         policy.model.backbone.to(memory_format=torch.channels_last)
     if "compile" in parts:
@@ -199,28 +211,35 @@ def profile_train(policy, batch, variant, repeats, stages):
 
 @torch.no_grad()
 def profile_inference(policy, image, variant, steps, stages):
-    """Median seconds per select_action, per stage (ACT: one query per step)."""
+    """Median milliseconds per select_action, per stage, then without the stage hooks (ACT: one
+    query per step)."""
     policy.eval()
     if isinstance(policy, ACTPolicy):
         policy.config.n_action_steps = 1
-    policy.reset()
-    g = torch.Generator().manual_seed(1)
     rows = []
-    for i in range(steps + 1):
-        obs = {OBS_STATE: torch.randn(1, 14, generator=g)}
-        if image is None:
-            obs[OBS_ENV_STATE] = torch.randn(1, ENV_DIM, generator=g)
-        else:
-            obs[TOP_CAMERA] = torch.rand(1, 3, *image, generator=g)
-        stages.take()
-        t0 = time.perf_counter()
-        with precision(variant):
-            policy.select_action(obs)
-        total = time.perf_counter() - t0
-        row = {("backbone" if k.startswith("backbone") else k): v for k, v in stages.take().items()}
-        row.update(rest=total - sum(row.values()), action=total)
-        if i:
-            rows.append(row)
+    for hooked in (True, False):
+        if not hooked:
+            stages.remove()
+        policy.reset()
+        g = torch.Generator().manual_seed(1)
+        for i in range(steps + 1):
+            obs = {OBS_STATE: torch.randn(1, 14, generator=g)}
+            if image is None:
+                obs[OBS_ENV_STATE] = torch.randn(1, ENV_DIM, generator=g)
+            else:
+                obs[TOP_CAMERA] = torch.rand(1, 3, *image, generator=g)
+            stages.take()
+            t0 = time.perf_counter()
+            with precision(variant):
+                policy.select_action(obs)
+            total = time.perf_counter() - t0
+            if hooked:
+                row = {("backbone" if k.startswith("backbone") else k): v for k, v in stages.take().items()}
+                row.update(rest=total - sum(row.values()), action=total)
+                if i:
+                    rows.append(row)
+            elif i:
+                rows[i - 1]["action_unhooked"] = total
     return {k: round(1000 * statistics.median(r.get(k, 0.0) for r in rows), 2) for k in rows[0]}
 
 

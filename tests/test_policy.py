@@ -1,5 +1,6 @@
 """ViperPolicy / ViperModel behaviour on small configs (real LeRobot classes, no mocks)."""
 
+import contextlib
 import copy
 
 import pytest
@@ -514,12 +515,12 @@ def test_pooled_image_tokens_shrink_the_grid_and_keep_one_path():
 
 
 def test_channels_last_backbone_learns_the_same_and_saves_like_nchw(tmp_path):
-    """backbone_channels_last: in training the backbone runs NHWC (its layer4 maps come out
-    channels-last; at inference NCHW), the features, the loss and the gradient equal the NCHW run up to float rounding (the gradient
-    as a whole: through train-mode BatchNorm over a few cells single entries differ by ~1%), and
-    parameters, gradients and Adam's moments stay in the default layout, so LeRobot's safetensors
-    savers (model and optimizer state, which refuse non-contiguous tensors) write them and they
-    load back."""
+    """backbone_channels_last: in training the backbone runs NHWC on channels-last frames (its
+    layer4 maps come out channels-last), the features, the loss and the gradient equal the NCHW
+    run up to float rounding (the gradient as a whole: through train-mode BatchNorm over a few
+    cells single entries differ by ~1%), and parameters, gradients and Adam's moments stay in the
+    default layout, so LeRobot's safetensors savers (model and optimizer state, which refuse
+    non-contiguous tensors) write them and they load back."""
     from lerobot.optim.optimizers import load_optimizer_state, save_optimizer_state
 
     results = {}
@@ -527,7 +528,6 @@ def test_channels_last_backbone_learns_the_same_and_saves_like_nchw(tmp_path):
         policy = make_policy(backbone_channels_last=nhwc)
         batch = random_training_batch(policy.config)
         with torch.no_grad():
-            assert policy.eval().model.encode_images(batch[IMG][:, 0]).is_contiguous()
             maps = policy.train().model.encode_images(batch[IMG][:, 0])
         assert maps.is_contiguous(memory_format=torch.channels_last) == nhwc
         loss, _ = policy.train().forward(batch)
@@ -549,6 +549,54 @@ def test_channels_last_backbone_learns_the_same_and_saves_like_nchw(tmp_path):
     for (name, a), b in zip(policy.state_dict().items(), loaded.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b, msg=name)
     load_optimizer_state(torch.optim.AdamW(loaded.parameters(), lr=1e-4), tmp_path / "optim")
+
+
+def test_channels_last_weights_at_inference_act_like_nchw_and_save_in_the_default_layout(tmp_path):
+    """In eval mode a `backbone_channels_last` policy holds its backbone's convolution weights
+    channels-last (one frame per call: no reordering each time), plans the same actions as the
+    NCHW policy with the same weights up to float rounding, saves a checkpoint from eval mode in
+    the default layout (safetensors would refuse otherwise) and trains again in it."""
+    nchw = make_policy(backbone_channels_last=False).eval()
+    nhwc = make_policy(backbone_channels_last=True)
+    nhwc.load_state_dict(nchw.state_dict())
+    nhwc.eval()
+    convs = [m.weight for m in nhwc.model.backbone.modules() if isinstance(m, torch.nn.Conv2d) and m.kernel_size > (1, 1)]
+    assert convs and all(w.is_contiguous(memory_format=torch.channels_last) and not w.is_contiguous() for w in convs)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        obs = observation(nhwc.config, g)
+        torch.testing.assert_close(nhwc.select_action(obs), nchw.select_action(obs), rtol=1e-4, atol=1e-5)
+    nhwc.save_pretrained(tmp_path / "model")  # from eval mode
+    assert not nhwc.training and all(w.is_contiguous(memory_format=torch.channels_last) for w in convs)
+    loaded = ViperPolicy.from_pretrained(tmp_path / "model")
+    for (name, a), b in zip(nchw.state_dict().items(), loaded.state_dict().values(), strict=True):
+        torch.testing.assert_close(a, b, msg=name)
+    assert all(p.is_contiguous() for p in nhwc.train().parameters())
+
+
+def test_inference_attention_runs_through_sdpa_not_the_fused_fast_path(monkeypatch):
+    """In eval mode `nn.TransformerEncoderLayer` takes PyTorch's fused path
+    (`torch._transformer_encoder_layer_fwd`, which materialises the attention matrix on CPU and
+    was 30% slower per action at the paper preset); the model runs its layers through SDPA
+    instead, plans the same actions up to float rounding, and leaves the global switch on."""
+    from lerobot_policy_viper import modeling_viper
+
+    policy = make_policy().eval()
+    calls = []
+    fused = torch._transformer_encoder_layer_fwd
+    monkeypatch.setattr(torch, "_transformer_encoder_layer_fwd", lambda *a, **k: calls.append(1) or fused(*a, **k))
+    observations = [observation(policy.config, torch.Generator().manual_seed(i)) for i in range(3)]
+
+    def actions():
+        policy.reset()
+        return torch.stack([policy.select_action(obs) for obs in observations])
+
+    sdpa = actions()
+    assert not calls and torch.backends.mha.get_fastpath_enabled()
+    monkeypatch.setattr(modeling_viper, "sdpa_attention", contextlib.nullcontext)  # the code before
+    fast = actions()
+    assert calls  # the check can fail: without the switch the fused path runs
+    torch.testing.assert_close(sdpa, fast, rtol=1e-4, atol=1e-5)
 
 
 def test_proprio_input_steps_hides_the_older_states_and_keeps_the_slots():

@@ -78,13 +78,15 @@ class ViperConfig(PreTrainedConfig):
             one token per layer4 cell (300 per 480x640 frame); 2 divides the image tokens by about
             4, and with them the transformer's cost at high resolution (issue 13: a documented,
             ablated deviation, never the paper preset's default).
-        backbone_channels_last: in training, feed the backbone its frames in channels-last
-            (NHWC) memory format, so its convolutions and BatchNorm run NHWC kernels (oneDNN on
-            CPU, cuDNN on CUDA). Inference stays NCHW: with one frame per step, reordering the
-            weights for each call costs more than NHWC saves. The parameters stay in the default
-            layout (checkpoints and optimizer state are unchanged and load either way); features,
-            loss and gradient equal the NCHW ones up to float rounding (tested). False: NCHW
-            throughout. Measured in `benchmarks/profile_policy.py` (issue 13).
+        backbone_channels_last: run the backbone's convolutions and BatchNorm on NHWC kernels
+            (oneDNN on CPU, cuDNN on CUDA). In training the frames go to the backbone in
+            channels-last memory format and the parameters stay in the default layout (many
+            frames per call; checkpoints and optimizer state unchanged). In eval mode the
+            backbone's weights are held channels-last instead (`ViperPolicy.train` switches
+            them; a checkpoint is always saved in the default layout): with one frame per step,
+            NCHW weights would be reordered at every call. Features, loss, gradient and actions
+            equal the NCHW ones up to float rounding (tested). False: NCHW throughout. Measured
+            in `benchmarks/profile_policy.py` (issue 13).
         dim_model: transformer width.
         n_heads: attention heads.
         dim_feedforward: MLP hidden size.

@@ -7,6 +7,7 @@ The policy executes the first mu actions and re-plans (receding horizon).
 """
 
 import bisect
+import contextlib
 import copy
 from collections import deque
 from pathlib import Path
@@ -76,6 +77,21 @@ class ImageBackbone(nn.Module):
 
     def forward(self, images: Tensor) -> Tensor:
         return self.body(images)["feature_map"]
+
+
+@contextlib.contextmanager
+def sdpa_attention():
+    """Run `nn.TransformerEncoderLayer`'s attention through `F.scaled_dot_product_attention` in
+    eval mode too, as in training. PyTorch's fused inference path for the layer (the
+    `torch.backends.mha` fast path) materialises the attention matrix on CPU: at the paper
+    preset's 1,600 tokens an action took 907 ms with it against 699 ms without (issue 13); at
+    160 tokens no difference. Same outputs up to float rounding (tested)."""
+    enabled = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)
+    try:
+        yield
+    finally:
+        torch.backends.mha.set_fastpath_enabled(enabled)
 
 
 def group_norm(channels: int) -> nn.GroupNorm:
@@ -250,10 +266,11 @@ class ViperModel(nn.Module):
             dim=1,
         )
         state_layers = []
-        for layer in self.layers:
-            x = layer(x)
-            if return_layers and self.state_head is not None:
-                state_layers.append(self.state_head(self.final_norm(x[:, h - n : h])))
+        with sdpa_attention():
+            for layer in self.layers:
+                x = layer(x)
+                if return_layers and self.state_head is not None:
+                    state_layers.append(self.state_head(self.final_norm(x[:, h - n : h])))
         x = self.final_norm(x)
 
         out = {"action": self.action_head(x[:, -n:])}
@@ -370,7 +387,42 @@ class ViperPolicy(PreTrainedPolicy):
             else None
         )
         self.monitor = None  # an optional stability monitor (lerobot_policy_viper.stability.monitor)
+        self._backbone_layout = torch.contiguous_format
         self.reset()
+
+    # ---- backbone weight layout
+    def train(self, mode: bool = True):
+        """nn.Module.train, and with `backbone_channels_last` the backbone's weight layout:
+        channels-last (NHWC) in eval mode, so a single-frame inference call runs NHWC kernels
+        without reordering the weights each time; the default layout in training, where
+        checkpoints (safetensors refuses non-contiguous tensors) and the optimizer's moments
+        need it. Values are untouched (a layout is only how the same numbers lie in memory)."""
+        super().train(mode)
+        if self.config.uses_images and self.config.backbone_channels_last:
+            self._set_backbone_layout(torch.contiguous_format if mode else torch.channels_last)
+        return self
+
+    def _inference_mode(self) -> None:
+        """eval() unless already there: nn.Module.eval walks every submodule (~0.5 ms with a
+        ResNet, and a control step asks three times)."""
+        if self.training or self.model.training:
+            self.eval()
+
+    def _set_backbone_layout(self, layout: torch.memory_format) -> None:
+        if layout is not self._backbone_layout:
+            self.model.backbone.to(memory_format=layout)
+            self._backbone_layout = layout
+
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """Save with the backbone's weights in the default layout, whatever the mode."""
+        if state_dict is not None:
+            state_dict = {k: v.contiguous() for k, v in state_dict.items()}
+        layout = self._backbone_layout
+        self._set_backbone_layout(torch.contiguous_format)
+        try:
+            super()._save_pretrained(save_directory, state_dict=state_dict)
+        finally:
+            self._set_backbone_layout(layout)
 
     # ---- optimisation
     def get_optim_params(self) -> list[dict]:
@@ -404,7 +456,7 @@ class ViperPolicy(PreTrainedPolicy):
         (default: the step after the last one observed; 0 for the first). Runs the backbone on
         the new frame only; `encode=False` skips it for a frame no plan will read (a plan that
         reads it raises). Returns the step."""
-        self.eval()
+        self._inference_mode()
         check_observation(batch, self.config)
         if step is None:
             step = 0 if self._state_history.last_step is None else self._state_history.last_step + 1
@@ -440,7 +492,7 @@ class ViperPolicy(PreTrainedPolicy):
         """Observe `batch` at `step` (if given) and return the model's whole prediction at that step
         (default: the last step observed): "action" (B, N, A), "state" (B, N, S) and "extero" where
         predicted. Kept as `last_plan`."""
-        self.eval()
+        self._inference_mode()
         if batch is not None:
             step = self.observe(batch, step)
         elif self._state_history.last_step is None:
@@ -458,7 +510,7 @@ class ViperPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """Return the action for this step: re-plan every mu steps, execute the first mu actions."""
-        self.eval()
+        self._inference_mode()
         if self.temporal_ensembler is not None:
             return self.temporal_ensembler.update(self.predict_action_chunk(batch))
         if self._action_queue:  # keep the histories current between re-plans

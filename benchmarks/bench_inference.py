@@ -1,0 +1,147 @@
+"""Milliseconds per action at inference, every variant interleaved: Viper as shipped, Viper with
+each of issue 13's inference changes undone, and LeRobot's ACT (one query per step), at the same
+image size, in one process.
+
+Timings on this machine drift by 10-30% within minutes, so the variants are not timed one after
+the other: each round runs a block of `--steps` `select_action` calls (mu = 1, batch 1, from a
+reset) of every variant in turn on the same observations, and the median over all rounds but the
+first (warm-up) is reported. All Viper variants hold the same weights. Variants:
+
+    shipped       the current code
+    nchw          `backbone_channels_last=False`: NCHW backbone weights in eval mode
+    mha_fastpath  PyTorch's fused `nn.TransformerEncoderLayer` inference path left on
+                  (no `sdpa_attention`)
+    eval_walk     `nn.Module.eval()` on every call, three per control step (no `_inference_mode`)
+    before        all three undone: the code before these changes
+    compile       shipped, with `torch.compile` of the model and of its backbone (compiled before
+                  the warm-up round; the compile time is reported apart)
+    token_pool2   shipped with `image_token_pool=2` (2x2 layer4 cells per image token; the same
+                  weights: pooling has no parameters), the documented deviation
+    act           LeRobot's ACT with `n_action_steps=1` (one query per step)
+
+Usage:
+
+    .venv/bin/python benchmarks/bench_inference.py [--presets camera paper] [--rounds 6] [--steps 10] \\
+        [--out benchmarks/results/inference.json]
+"""
+
+import argparse
+import contextlib
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+
+from lerobot_policy_viper import modeling_viper
+
+sys.path.insert(0, str(Path(__file__).parent))
+from profile_policy import ENV_DIM, PRESETS, TOP_CAMERA, make  # noqa: E402
+
+VARIANTS = ("shipped", "nchw", "mha_fastpath", "eval_walk", "before", "compile", "token_pool2", "act")
+SDPA_ATTENTION = modeling_viper.sdpa_attention
+# the inference changes each Viper variant undoes
+UNDONE = {"shipped": set(), "nchw": {"nchw"}, "mha_fastpath": {"mha_fastpath"}, "eval_walk": {"eval_walk"},
+          "before": {"nchw", "mha_fastpath", "eval_walk"}, "compile": set(), "token_pool2": set()}
+
+
+def build(preset: str, variant: str):
+    """(policy, undone changes) of a variant, in eval mode."""
+    image, _, viper_kw, act_kw = PRESETS[preset]
+    torch.manual_seed(0)
+    if variant == "act":
+        policy = make("act", image, act_kw)
+        policy.config.n_action_steps = 1
+        return policy.eval(), set()
+    undone = UNDONE[variant]
+    model_variant = "token_pool2" if variant == "token_pool2" else "nchw" if "nchw" in undone else "fp32"
+    policy = make("viper", image, viper_kw, model_variant)
+    if "eval_walk" in undone:
+        policy._inference_mode = policy.eval  # what observe / plan / select_action called before
+    return policy.eval(), undone
+
+
+def observations(preset: str, n: int) -> list[dict]:
+    image = PRESETS[preset][0]
+    g = torch.Generator().manual_seed(1)
+    out = []
+    for _ in range(n):
+        obs = {OBS_STATE: torch.randn(1, 14, generator=g)}
+        if image is None:
+            obs[OBS_ENV_STATE] = torch.randn(1, ENV_DIM, generator=g)
+        else:
+            obs[TOP_CAMERA] = torch.rand(1, 3, *image, generator=g)
+        out.append(obs)
+    return out
+
+
+def block(policy, undone: set, obs: list[dict]) -> list[float]:
+    """Seconds of each select_action call of one block, from a reset."""
+    modeling_viper.sdpa_attention = contextlib.nullcontext if "mha_fastpath" in undone else SDPA_ATTENTION
+    policy.reset()
+    times = []
+    with torch.no_grad():
+        for o in obs:
+            start = time.perf_counter()
+            policy.select_action(o)
+            times.append(time.perf_counter() - start)
+    modeling_viper.sdpa_attention = SDPA_ATTENTION
+    return times
+
+
+def bench_preset(preset: str, variants, rounds: int, steps: int) -> dict:
+    policies = {v: build(preset, v) for v in variants}
+    viper = [v for v in variants if v != "act"]
+    for v in viper[1:]:  # every Viper variant holds the same weights
+        policies[v][0].load_state_dict(policies[viper[0]][0].state_dict())
+        policies[v][0].eval()
+    obs = observations(preset, steps)
+    compile_s = None
+    if "compile" in policies:
+        model, start = policies["compile"][0].model, time.perf_counter()
+        model.compile()
+        model.backbone.compile()
+        block(*policies["compile"], obs[:2])  # the compilation itself
+        compile_s = round(time.perf_counter() - start, 1)
+    times = {v: [] for v in variants}
+    for r in range(rounds + 1):
+        for v in variants:
+            t = block(*policies[v], obs)
+            if r:  # round 0 is warm-up
+                times[v] += t
+    ms = {v: round(1000 * statistics.median(t), 2) for v, t in times.items()}
+    row = {"preset": preset, "image": PRESETS[preset][0], "rounds": rounds, "steps_per_block": steps, "ms_per_action": ms,
+           "compile_s": compile_s}
+    if "act" in ms:
+        row["x_act"] = {v: round(m / ms["act"], 2) for v, m in ms.items() if v != "act"}
+    if "before" in ms:
+        row["x_before"] = {v: round(m / ms["before"], 2) for v, m in ms.items() if v not in ("act", "before")}
+    return row
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--presets", nargs="+", default=["camera", "paper"], choices=list(PRESETS))
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--rounds", type=int, default=6, help="timed rounds (after one warm-up round)")
+    ap.add_argument("--steps", type=int, default=10, help="select_action calls per variant per round")
+    ap.add_argument("--note", default="nothing else running")
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/inference.json"))
+    args = ap.parse_args()
+    rows = []
+    for preset in args.presets:
+        rows.append(bench_preset(preset, args.variants, args.rounds, args.steps))
+        print(json.dumps(rows[-1]), flush=True)
+        result = {"machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
+                  "torch": torch.__version__, "command": " ".join(sys.argv), "note": args.note, "rows": rows}
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -84,8 +84,9 @@ def sdpa_attention():
     """Run `nn.TransformerEncoderLayer`'s attention through `F.scaled_dot_product_attention` in
     eval mode too, as in training. PyTorch's fused inference path for the layer (the
     `torch.backends.mha` fast path) materialises the attention matrix on CPU: at the paper
-    preset's 1,600 tokens an action took 907 ms with it against 699 ms without (issue 13); at
-    160 tokens no difference. Same outputs up to float rounding (tested)."""
+    preset's 1,600 tokens an action took 1141 ms with it against 726 ms without, at 160 tokens
+    no measurable difference (`benchmarks/bench_inference.py`, issue 13). Same outputs up to
+    float rounding (tested)."""
     enabled = torch.backends.mha.get_fastpath_enabled()
     torch.backends.mha.set_fastpath_enabled(False)
     try:

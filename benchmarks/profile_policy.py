@@ -8,8 +8,9 @@ no-grad eq. 5 references), transformer forward (Viper's self-attention stack; AC
 decoder and VAE encoder), the rest of the forward (tokenisers, heads, loss), backward, optimizer
 step. Inference stages (one `select_action` per control step at mu = 1, ACT one query per step):
 backbone, transformer, rest, their sum "action", and "action_unhooked", the same calls timed
-again without the stage hooks: PyTorch runs `nn.TransformerEncoderLayer` on its fused fast path
-only when no hook is attached, so that is what a policy costs in lerobot-eval. Each variant (`--variants`) is measured for both policies:
+again without the stage hooks, what lerobot-eval pays (hooks add their own overhead, and PyTorch
+runs `nn.TransformerEncoderLayer` on its fused path, which "mha_fastpath" leaves on, only when no
+hook is attached). Each variant (`--variants`) is measured for both policies:
 "fp32" as shipped (`backbone_channels_last`: Viper trains its backbone on channels-last frames
 and holds its weights channels-last in eval mode; ACT NCHW), "nchw" (Viper only:
 `backbone_channels_last=False`, the code before that option, and the layout of every Viper row

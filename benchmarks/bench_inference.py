@@ -35,12 +35,11 @@ import time
 from pathlib import Path
 
 import torch
-from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
 from lerobot_policy_viper import modeling_viper
 
 sys.path.insert(0, str(Path(__file__).parent))
-from profile_policy import ENV_DIM, PRESETS, TOP_CAMERA, make  # noqa: E402
+from profile_policy import PRESETS, make, observation  # noqa: E402
 
 VARIANTS = ("shipped", "nchw", "mha_fastpath", "eval_walk", "before", "compile", "token_pool2", "act")
 SDPA_ATTENTION = modeling_viper.sdpa_attention
@@ -66,17 +65,8 @@ def build(preset: str, variant: str):
 
 
 def observations(preset: str, n: int) -> list[dict]:
-    image = PRESETS[preset][0]
     g = torch.Generator().manual_seed(1)
-    out = []
-    for _ in range(n):
-        obs = {OBS_STATE: torch.randn(1, 14, generator=g)}
-        if image is None:
-            obs[OBS_ENV_STATE] = torch.randn(1, ENV_DIM, generator=g)
-        else:
-            obs[TOP_CAMERA] = torch.rand(1, 3, *image, generator=g)
-        out.append(obs)
-    return out
+    return [observation(PRESETS[preset][0], g) for _ in range(n)]
 
 
 def block(policy, undone: set, obs: list[dict]) -> list[float]:
@@ -98,7 +88,6 @@ def bench_preset(preset: str, variants, rounds: int, steps: int) -> dict:
     viper = [v for v in variants if v != "act"]
     for v in viper[1:]:  # every Viper variant holds the same weights
         policies[v][0].load_state_dict(policies[viper[0]][0].state_dict())
-        policies[v][0].eval()
     obs = observations(preset, steps)
     compile_s = None
     if "compile" in policies:

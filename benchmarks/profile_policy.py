@@ -210,6 +210,16 @@ def profile_train(policy, batch, variant, repeats, stages):
     return {k: round(statistics.median(r.get(k, 0.0) for r in rows), 4) for k in rows[0]}
 
 
+def observation(image, generator) -> dict:
+    """One random batch-1 observation: joints and the camera frame, or the environment state."""
+    obs = {OBS_STATE: torch.randn(1, 14, generator=generator)}
+    if image is None:
+        obs[OBS_ENV_STATE] = torch.randn(1, ENV_DIM, generator=generator)
+    else:
+        obs[TOP_CAMERA] = torch.rand(1, 3, *image, generator=generator)
+    return obs
+
+
 @torch.no_grad()
 def profile_inference(policy, image, variant, steps, stages):
     """Median milliseconds per select_action, per stage, then without the stage hooks (ACT: one
@@ -224,11 +234,7 @@ def profile_inference(policy, image, variant, steps, stages):
         policy.reset()
         g = torch.Generator().manual_seed(1)
         for i in range(steps + 1):
-            obs = {OBS_STATE: torch.randn(1, 14, generator=g)}
-            if image is None:
-                obs[OBS_ENV_STATE] = torch.randn(1, ENV_DIM, generator=g)
-            else:
-                obs[TOP_CAMERA] = torch.rand(1, 3, *image, generator=g)
+            obs = observation(image, g)
             stages.take()
             t0 = time.perf_counter()
             with precision(variant):

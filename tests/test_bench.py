@@ -7,7 +7,7 @@ import pytest
 from helpers import SMALL
 
 from lerobot_policy_viper.bench import grid as grid_mod
-from lerobot_policy_viper.bench.cli import main
+from lerobot_policy_viper.bench.cli import main, timing
 from lerobot_policy_viper.bench.grid import POLICIES, Cell, PolicySpec, Track, grid
 from lerobot_policy_viper.bench.report import write_report
 from lerobot_policy_viper.bench.runner import Training, best_lrs, evaluate, finished_cells, run_cell, stage_counts
@@ -95,7 +95,18 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert finished_cells(results) == {r["cell"] for r in rows}
     assert best_lrs(results) == {"viper": 1e-4}
     report = write_report(results, tmp_path / "out").read_text()
-    assert "| viper (default) | 88% [76, 94]" in report
+    assert "| viper (default) | 88% [76, 94] | - | - |" in report and "ms/action: not measured yet" in report
+    # ms/action and parameters come from `viper-bench timing`'s file beside the results.
+    (tmp_path / "timing.json").write_text(json.dumps({
+        "machine": "x86_64, 2 CPU cores, no GPU", "commit": "abc1234", "note": "nothing else running", "steps": 200,
+        "ms_per_action": {"viper/default/state": {"ms_per_action_mean": 7.8, "params": 3_300_000},
+                          "act/chunk/state": {"ms_per_action_mean": 0.3, "params": 3_900_000}}}))
+    report = write_report(results, tmp_path / "out").read_text()
+    line = {ln.split(" | ")[0]: ln for ln in report.split("## Table I layout")[1].split("###")[0].splitlines() if ln.startswith("| ")}
+    assert line["| viper (default)"] == "| viper (default) | 88% [76, 94] | 7.8 | 3.30M | 0.60 | 53.30 |"
+    assert line["| act (chunk)"].endswith("| 0.3 | 3.90M | 0.60 | 53.30 |")
+    assert line["| act (ensemble)"].endswith("| - | - | 0.60 | 53.30 |")  # not measured
+    assert "mean over 200 closed-loop steps" in report and "commit abc1234; nothing else running." in report
     assert "Viper 88% vs act (chunk) 20%: Viper better" in report
     assert "Viper 88% vs act (ensemble) 84%: no measurable difference" in report
     assert "Table II layout" in report and "viper-actions-only (default) | 70%" in report
@@ -151,3 +162,9 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
     again = evaluate(tmp_path, cell, training, tmp_path / "data" / "TransferCube-v0_state", log=None, episodes=2)
     assert [e["success_pct"] for e in again] == [e["success_pct"] for e in row["evals"]]
     assert all(e["eval_wall_s"] == 0 for e in again)
+    # ms per action of the final checkpoint, every mode, in this process, written beside the results.
+    measured = json.loads(timing(tmp_path, results, "test", steps=8).read_text())
+    assert measured["note"] == "test" and measured["steps"] == 8 and "CPU cores" in measured["machine"]
+    assert set(measured["ms_per_action"]) == {"tiny/mu1/tiny", "tiny/mu4/tiny"}
+    for t in measured["ms_per_action"].values():
+        assert t["ms_per_action_mean"] > 0 and t["ms_per_action_p95"] > 0 and t["params"] > 0 and t["task"] == cell.task

@@ -2,7 +2,7 @@
 
     viper-bench run --grid state --out outputs/bench --dry-run      # the plan and its estimated time
     viper-bench run --grid state --out outputs/bench                # run (resumes where it stopped)
-    viper-bench timing --out outputs/bench                          # ms per action, one process
+    viper-bench timing --out outputs/bench --note "..."             # ms per action, one process
     viper-bench report --out outputs/bench --dest benchmarks/results/bench
 
 Grids: lr-search, state, camera, ablations, attribution, replanning, all (see `bench/grid.py`).
@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from .grid import POLICIES, grid
-from .runner import Training, best_lrs, data_dir, finished_cells, run_cell
+from .runner import Training, best_lrs, commit, data_dir, finished_cells, machine, run_cell
 
 
 def plan(cells, done: set[str]) -> str:
@@ -30,8 +30,9 @@ def plan(cells, done: set[str]) -> str:
     return "\n".join(lines)
 
 
-def timing(out: Path, results: Path) -> Path:
-    """ms per action of every (policy, mode, track)'s final checkpoint, in this one process."""
+def timing(out: Path, results: Path, note: str, steps: int = 200) -> Path:
+    """ms per action of every (policy, mode, track)'s final checkpoint, all in this one process,
+    written beside the results file (`timing.json`) with the machine, the commit and `note`."""
     from .grid import Cell
     from .timing import ms_per_action
 
@@ -41,19 +42,19 @@ def timing(out: Path, results: Path) -> Path:
         if r["lr"] is not None or r["seed"] != 0:
             continue
         cell = Cell(r["task"], r["policy"], r["track"], r["seed"])
-        training = Training(out, cell)
-        ckpt = training.checkpoint(r["train_steps"])
+        ckpt = Training(out, cell).checkpoint(r["train_steps"])
         for mode, overrides in POLICIES[r["policy"]].eval_modes.items():
             key = f"{r['policy']}/{mode}/{r['track']}"
             if key in measured:
                 continue
             kw = dict(a.removeprefix("--policy.").split("=", 1) for a in overrides)
             kw = {k: json.loads(v) for k, v in kw.items()}
-            measured[key] = {**ms_per_action(ckpt, r["task"], data_dir(out, r["task"], cell.track_spec), kw),
+            measured[key] = {**ms_per_action(ckpt, r["task"], data_dir(out, r["task"], cell.track_spec), kw, steps),
                              "task": r["task"]}
             print(key, measured[key], flush=True)
-    dest = out / "timing.json"
-    dest.write_text(json.dumps(measured, indent=1))
+    dest = results.parent / "timing.json"
+    dest.write_text(json.dumps({"machine": machine(), "commit": commit(), "note": note, "steps": steps,
+                                "ms_per_action": measured}, indent=1) + "\n")
     return dest
 
 
@@ -67,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--dry-run", action="store_true", help="print the plan and its estimated time")
     r.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     t = sub.add_parser("timing", help="ms per action of the finished cells, measured in one process")
+    t.add_argument("--steps", type=int, default=200, help="closed-loop steps per policy and mode")
+    t.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     rep = sub.add_parser("report", help="tables and plots from the results file")
     rep.add_argument("--dest", type=Path, default=Path("benchmarks/results/bench"))
     for p in (r, t, rep):
@@ -94,11 +97,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{cell.key}: " + ", ".join(f"{e['mode']}@{e['mark_min']:g}min {e['success_pct']:.0f}%"
                                                   for e in row["evals"]), flush=True)
         elif args.command == "timing":
-            print(f"wrote {timing(args.out, results)}")
+            print(f"wrote {timing(args.out, results, args.note, args.steps)}")
         else:
             from .report import write_report
 
-            print(f"wrote {write_report(results, args.dest, args.out / 'timing.json')}")
+            print(f"wrote {write_report(results, args.dest)}")
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"viper-bench: error: {e}", file=sys.stderr)
         return 2

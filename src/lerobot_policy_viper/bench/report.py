@@ -165,13 +165,26 @@ def configurations(rows: list[dict]) -> list[str]:
     return lines + [""]
 
 
-def write_report(results: Path, dest: Path, timing_file: Path | None = None) -> Path:
+def timing_note(measured: dict) -> list[str]:
+    """Where the ms/action column comes from (`viper-bench timing`'s `timing.json`)."""
+    if not measured:
+        return ["ms/action: not measured yet (`viper-bench timing`).", ""]
+    return [f"ms/action: `viper-bench timing`, every policy and mode in one process, mean over "
+            f"{measured['steps']} closed-loop steps of its final checkpoint (preprocessing, `select_action`, "
+            f"postprocessing; a chunking policy pays its query once per chunk); {measured['machine']}, commit "
+            f"{measured['commit'] or 'not recorded'}; {measured['note']}.", ""]
+
+
+def write_report(results: Path, dest: Path) -> Path:
+    """report.md and the PNGs in `dest`, from `results` and the `timing.json` beside it (if any)."""
     rows = load(results)
-    timing = json.loads(timing_file.read_text()) if timing_file and timing_file.is_file() else {}
+    timing_file = results.parent / "timing.json"
+    measured = json.loads(timing_file.read_text()) if timing_file.is_file() else {}
+    timing = measured.get("ms_per_action", {})
     dest.mkdir(parents=True, exist_ok=True)
     parts = ["# viper-bench report", "", f"From `{results.name}` ({len(rows)} cells). Success at the track's budget "
              "on 50 held-out seeds (100000+), Wilson 95% interval in brackets; a difference inside "
-             "overlapping intervals is reported as no measurable effect.", ""]
+             "overlapping intervals is reported as no measurable effect.", "", *timing_note(measured)]
     for track in ("state", "camera"):
         t = table(rows, track, BASELINES, timing)
         if t:

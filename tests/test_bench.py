@@ -10,7 +10,8 @@ from lerobot_policy_viper.bench import grid as grid_mod
 from lerobot_policy_viper.bench.cli import main, timing
 from lerobot_policy_viper.bench.grid import POLICIES, Cell, PolicySpec, Track, grid
 from lerobot_policy_viper.bench.report import write_report
-from lerobot_policy_viper.bench.runner import Training, best_lrs, evaluate, finished_cells, run_cell, stage_counts
+from lerobot_policy_viper.bench.runner import (Training, best_lrs, checkpoint_curve, evaluate, finished_cells, run_cell,
+                                               stage_counts)
 from lerobot_policy_viper.bench.stats import overlap, wilson
 
 
@@ -29,8 +30,8 @@ def test_the_wall_clock_budget_not_the_step_calibration_ends_training(tmp_path):
     viper = Training(tmp_path, Cell("TransferCube-v0", "viper", "state"))
     assert viper.save_every == round(2.5 * 60 / 0.9) == 167
     assert viper.total_steps == 167 * 12 and viper.total_steps * 0.9 >= 1.5 * 20 * 60
-    cosine = Training(tmp_path, Cell("TransferCube-v0", "viper-cosine", "state"))
-    assert cosine.total_steps == 167 * 8
+    cosine = Training(tmp_path, Cell("TransferCube-v0", "viper-cosine", "state"))  # calibrated at 1.2 s/step
+    assert cosine.save_every == 125 and cosine.total_steps == 125 * 8 == 20 * 60 / 1.2
     viper.dir.mkdir(parents=True)
     viper.times_file.write_text(json.dumps({"167": 100.0, "1336": 900.0}))
     assert not viper.done()  # the calibrated step count reached at 15 min: the budget is not spent
@@ -54,7 +55,9 @@ def test_grids_cover_the_issue_and_share_cells_once():
     assert chunked.train_key == Cell("TransferCube-v0", "viper", "state").key and chunked.estimated_min() < 10
     attribution = {c.policy for c in grid("attribution")}
     assert attribution == {"viper-actions-only", "viper-one-extero-frame", "viper-proprio-1", "viper-chunked",
-                           "viper-cosine"}
+                           "viper-cosine", "act-no-vae"}
+    no_vae = Cell("TransferCube-v0", "act-no-vae", "state")
+    assert "--policy.use_vae=false" in no_vae.train_flags() and set(no_vae.eval_modes) == {"chunk", "ensemble"}
     assert "--policy.proprio_input_steps=1" in Cell("TransferCube-v0", "viper-proprio-1", "state").train_flags()
     replanning = grid("replanning")  # inference-only: evaluates each task's trained Viper at mu = 5 and 50
     assert {(c.task, c.policy) for c in replanning} == {(t, p) for t in grid_mod.TASKS for p in ("viper-mu5", "viper-chunked")}
@@ -110,6 +113,9 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert "Viper 88% vs act (chunk) 20%: Viper better" in report
     assert "Viper 88% vs act (ensemble) 84%: no measurable difference" in report
     assert "Table II layout" in report and "viper-actions-only (default) | 70%" in report
+    table2 = report.split("## Table II layout")[1].split("\n## ")[0]  # with its verdicts and stage table
+    assert "Viper 88% vs viper-actions-only (default) 70%: no measurable difference." in table2
+    assert "| viper-actions-only (default) | 78% | 74% | 72% | 70% |" in table2 and "act (" not in table2
     assert "| viper | 0.0003 | 40%" in report
     # Viper's variants are compared with it in their own sections, not with the baselines.
     table1 = report.split("## Table II")[0]
@@ -129,6 +135,34 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert "| 8: TransferCube-v0/state/viper/seed0, " in report and "| not recorded | not recorded | test |" in report
     png = (tmp_path / "out" / "curve_TransferCube-v0_state.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_report_shows_every_checkpoint_of_a_cell_and_its_spread(tmp_path):
+    results = tmp_path / "results.jsonl"
+    results.write_text(json.dumps(_row("Insertion-v0", "viper-no-soft-constraints", 2)) + "\n")
+    cell = "Insertion-v0/state/viper-no-soft-constraints/seed0"
+    pts = [(2.5, 0), (5.0, 10), (7.5, 30), (10.0, 44), (12.5, 20), (15.0, 36), (17.5, 8), (20.0, 2)]
+    (tmp_path / "checkpoints.jsonl").write_text("".join(
+        json.dumps({"cell": cell, "mode": "default", "step": 100 * i, "train_min": m, "success_pct": pct,
+                    "wilson95_pct": wilson(pct // 2, 50)}) + "\n" for i, (m, pct) in enumerate(pts, 1)))
+    report = write_report(results, tmp_path / "out").read_text()
+    section = report.split("## Checkpoint to checkpoint")[1]
+    assert f"| {cell} (default) | 2.5: 0, 5.0: 10, 7.5: 30, 10.0: 44, 12.5: 20, 15.0: 36, 17.5: 8, 20.0: 2 | 2 - 44 |" in section
+    assert "![checkpoints_Insertion-v0_state](checkpoints_Insertion-v0_state.png)" in section
+    assert (tmp_path / "out" / "checkpoints_Insertion-v0_state.png").read_bytes()[:4] == b"\x89PNG"
+    # Without the file, no section.
+    (tmp_path / "checkpoints.jsonl").unlink()
+    assert "## Checkpoint to checkpoint" not in write_report(results, tmp_path / "out").read_text()
+
+
+def test_checkpoints_command_names_a_selection_that_matches_no_finished_cell(tmp_path, capsys):
+    results = tmp_path / "results.jsonl"
+    results.write_text(json.dumps(_row("TransferCube-v0", "viper-horizon1", 38)) + "\n")
+    assert main(["checkpoints", "--grid", "ablations", "--only", "Insertion", "--out", str(tmp_path),
+                 "--results", str(results)]) == 2
+    assert "no finished cell of grid 'ablations' matches --only 'Insertion'" in capsys.readouterr().err
+    with pytest.raises(FileNotFoundError, match="no trained checkpoints for TransferCube-v0/state/viper-horizon1"):
+        checkpoint_curve(tmp_path, Cell("TransferCube-v0", "viper-horizon1", "state"), tmp_path / "c.jsonl", "test")
 
 
 def test_stage_counts_read_lerobot_evals_per_episode_max_rewards():
@@ -162,6 +196,18 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
     again = evaluate(tmp_path, cell, training, tmp_path / "data" / "TransferCube-v0_state", log=None, episodes=2)
     assert [e["success_pct"] for e in again] == [e["success_pct"] for e in row["evals"]]
     assert all(e["eval_wall_s"] == 0 for e in again)
+    # Every saved checkpoint in the first mode; the marks' evaluations on disk are reused, and a
+    # second call (resuming) evaluates nothing.
+    curves = tmp_path / "checkpoints.jsonl"
+    lines = checkpoint_curve(tmp_path, cell, curves, "test", episodes=2, batch_size=2)
+    assert [p["step"] for p in lines] == sorted(map(int, training.times)) and {p["mode"] for p in lines} == {"mu1"}
+    marks = {e["step"]: e for e in row["evals"] if e["mode"] == "mu1"}
+    for p in lines:
+        assert p["cell"] == cell.key and p["episodes"] == 2 and p["note"] == "test" and "CPU cores" in p["machine"]
+        if p["step"] in marks:
+            assert p["eval_wall_s"] == 0 and p["success_pct"] == marks[p["step"]]["success_pct"]
+    assert checkpoint_curve(tmp_path, cell, curves, "test", episodes=2, batch_size=2) == []
+    assert len(curves.read_text().splitlines()) == len(lines)
     # ms per action of the final checkpoint, every mode, in this process, written beside the results.
     measured = json.loads(timing(tmp_path, results, "test", steps=8).read_text())
     assert measured["note"] == "test" and measured["steps"] == 8 and "CPU cores" in measured["machine"]

@@ -3,6 +3,7 @@
     viper-bench run --grid state --out outputs/bench --dry-run      # the plan and its estimated time
     viper-bench run --grid state --out outputs/bench                # run (resumes where it stopped)
     viper-bench timing --out outputs/bench --note "..."             # ms per action, one process
+    viper-bench checkpoints --grid ablations --only Insertion       # every checkpoint of finished cells
     viper-bench report --out outputs/bench --dest benchmarks/results/bench
 
 Grids: lr-search, state, camera, ablations, attribution, replanning, all (see `bench/grid.py`).
@@ -14,7 +15,7 @@ import sys
 from pathlib import Path
 
 from .grid import POLICIES, grid
-from .runner import Training, best_lrs, commit, data_dir, finished_cells, machine, run_cell
+from .runner import Training, best_lrs, checkpoint_curve, commit, data_dir, finished_cells, machine, run_cell
 
 
 def plan(cells, done: set[str]) -> str:
@@ -70,9 +71,14 @@ def main(argv: list[str] | None = None) -> int:
     t = sub.add_parser("timing", help="ms per action of the finished cells, measured in one process")
     t.add_argument("--steps", type=int, default=200, help="closed-loop steps per policy and mode")
     t.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
+    c = sub.add_parser("checkpoints", help="evaluate every saved checkpoint of finished cells (the noise of a "
+                       "single-checkpoint figure), appended to checkpoints.jsonl beside the results")
+    c.add_argument("--grid", default="state")
+    c.add_argument("--only", default=None, help="only cells whose key contains this text")
+    c.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     rep = sub.add_parser("report", help="tables and plots from the results file")
     rep.add_argument("--dest", type=Path, default=Path("benchmarks/results/bench"))
-    for p in (r, t, rep):
+    for p in (r, t, c, rep):
         p.add_argument("--out", type=Path, default=Path("outputs/bench"), help="data, checkpoints, eval logs")
         p.add_argument("--results", type=Path, default=Path("benchmarks/results/bench/results.jsonl"),
                        help="finished cells (JSONL, one line per cell): committed, so a run resumes from a fresh "
@@ -96,6 +102,15 @@ def main(argv: list[str] | None = None) -> int:
                 row = run_cell(args.out, cell, results, args.note, None if cell.lr is not None else lrs.get(base))
                 print(f"{cell.key}: " + ", ".join(f"{e['mode']}@{e['mark_min']:g}min {e['success_pct']:.0f}%"
                                                   for e in row["evals"]), flush=True)
+        elif args.command == "checkpoints":
+            done = finished_cells(results)
+            cells = [c for c in grid(args.grid) if c.key in done and (args.only is None or args.only in c.key)]
+            if not cells:
+                raise ValueError(f"no finished cell of grid {args.grid!r} matches --only {args.only!r}")
+            for cell in cells:
+                for line in checkpoint_curve(args.out, cell, results.parent / "checkpoints.jsonl", args.note):
+                    print(f"{cell.key} step {line['step']} ({line['train_min']:g} min): {line['success_pct']:.0f}%",
+                          flush=True)
         elif args.command == "timing":
             print(f"wrote {timing(args.out, results, args.note, args.steps)}")
         else:

@@ -105,9 +105,16 @@ POLICIES: dict[str, PolicySpec] = {
                                    for k, v in _VIPER.items()}, s_per_step={"state": 0.8}),
     "viper-proprio-1": PolicySpec("viper-proprio-1", {k: (*v, "--policy.proprio_input_steps=1")
                                                       for k, v in _VIPER.items()}, s_per_step={"state": 0.9}),
+    # The cosine schedule anneals over `--steps`, so its s_per_step is the rate measured on the day the
+    # cell ran (Viper-sized models took 1.18-1.25 s per step that day, against 0.9-1.0 s earlier).
     "viper-cosine": PolicySpec("viper-cosine", {k: (*v, "--policy.scheduler=cosine_annealing_with_warmup")
-                                                for k, v in _VIPER.items()}, s_per_step={"state": 0.9},
+                                                for k, v in _VIPER.items()}, s_per_step={"state": 1.2},
                                step_headroom=1.0),
+    # ACT's side of the attribution: its conditional-VAE objective (kl_weight 10) switched off.
+    "act-no-vae": PolicySpec(
+        "act-no-vae", {"state": (*_ACT, "--policy.use_vae=false", "--batch_size=32")},
+        eval_modes={"chunk": (), "ensemble": ("--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=0.01")},
+        s_per_step={"state": 0.5}, lr_flags=("--policy.optimizer_lr={lr}", "--policy.optimizer_lr_backbone={lr}")),
     "viper-chunked": PolicySpec("viper-chunked", _VIPER, eval_modes={"mu50": ("--policy.n_action_steps=50",)},
                                 s_per_step={"state": 0.9}, trains_as="viper"),
     "viper-mu5": PolicySpec("viper-mu5", _VIPER, eval_modes={"mu5": ("--policy.n_action_steps=5",)},
@@ -176,8 +183,10 @@ class Cell:
 BASELINES = ("viper", "act", "dp")
 ABLATIONS = ("viper-actions-only", "viper-horizon1", "viper-no-soft-constraints")
 # Each of Viper's ingredients switched alone: state prediction, the exteroceptive history (one frame),
-# the proprio history (the current state only), mu = 1 re-planning (chunked: mu = 50), the lr schedule.
-ATTRIBUTION = ("viper-actions-only", "viper-one-extero-frame", "viper-proprio-1", "viper-chunked", "viper-cosine")
+# the proprio history (the current state only), mu = 1 re-planning (chunked: mu = 50), the lr schedule;
+# and from ACT's side, its conditional-VAE objective switched off (ACT's lr, 1e-4, from the search).
+ATTRIBUTION = ("viper-actions-only", "viper-one-extero-frame", "viper-proprio-1", "viper-chunked", "viper-cosine",
+               "act-no-vae")
 # The re-planning interval: Viper's trained model executed mu = 5 (the paper's Fig. 6) and mu = 50 (a whole
 # chunk, as ACT by default) actions per plan instead of mu = 1, on every task.
 REPLANNING = ("viper-mu5", "viper-chunked")

@@ -1,4 +1,5 @@
-"""`viper-bench report`: tables and plots from the results file alone.
+"""`viper-bench report`: tables and plots from the results file alone (and, where they exist, the
+`timing.json` and `checkpoints.jsonl` beside it).
 
 Table I layout: one row per policy and inference mode, per task the success % at the track's
 budget with its Wilson 95% interval, then ms per action, parameters, train s/step and samples/s.
@@ -140,6 +141,51 @@ def curves(rows: list[dict], dest: Path) -> list[Path]:
     return paths
 
 
+def checkpoint_section(points: list[dict], dest: Path) -> list[str]:
+    """`viper-bench checkpoints`' lines: per cell, success at every saved checkpoint (the noise of a
+    figure read off one checkpoint), as a table and one PNG per cell's task and track."""
+    if not points:
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_cell = defaultdict(list)
+    for p in points:
+        by_cell[(p["cell"], p["mode"])].append(p)
+    lines = ["## Checkpoint to checkpoint", "", "Every saved checkpoint of a cell on the same 50 seeds "
+             "(`viper-bench checkpoints`): how far success moves between neighbouring checkpoints of one "
+             "training run, i.e. how much a figure read off a single checkpoint can be trusted.", "",
+             "| cell (mode) | success at each checkpoint (minutes of training: %) | lowest - highest after the first half |",
+             "|---|---|---|"]
+    figures = defaultdict(list)
+    for (cell, mode), pts in sorted(by_cell.items()):
+        pts.sort(key=lambda p: p["train_min"])
+        late = [p["success_pct"] for p in pts if p["train_min"] >= pts[-1]["train_min"] / 2]
+        lines.append(f"| {cell} ({mode}) | " + ", ".join(f"{p['train_min']:.1f}: {p['success_pct']:.0f}" for p in pts)
+                     + f" | {min(late):.0f} - {max(late):.0f} |")
+        task, track = cell.split("/")[:2]
+        figures[(task, track)].append((cell, mode, pts))
+    lines.append("")
+    for (task, track), series in sorted(figures.items()):
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for cell, mode, pts in series:
+            x, y = [p["train_min"] for p in pts], [p["success_pct"] for p in pts]
+            err = [[p["success_pct"] - p["wilson95_pct"][0] for p in pts], [p["wilson95_pct"][1] - p["success_pct"] for p in pts]]
+            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=f"{cell.split('/')[2]} ({mode})")
+        ax.set(xlabel="training wall-clock (min)", ylabel="success % (Wilson 95%)", ylim=(-2, 102),
+               title=f"{task}, {track} track: every checkpoint")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        path = dest / f"checkpoints_{task}_{track}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        lines += [f"![{path.stem}]({path.name})", ""]
+    return lines
+
+
 def configurations(rows: list[dict]) -> list[str]:
     """What each policy trained with (its lerobot-train flags per track, paths relative to the
     project), its evaluated inference modes, and where and beside what the cells ran."""
@@ -196,7 +242,8 @@ def write_report(results: Path, dest: Path) -> Path:
                             ("Attribution (each ingredient switched alone), state track", ("viper", *ATTRIBUTION))):
         t = table(rows, "state", policies, timing) if any(r["policy"] in policies[1:] for r in rows) else ""
         if t:
-            parts += [f"## {title}", "", t, ""]
+            parts += [f"## {title}", "", t, "", *comparisons(rows, "state", policies[1:]), "",
+                      *stages(rows, "state", policies)]
     if any(r["policy"] in REPLANNING for r in rows):
         policies = ("viper", *REPLANNING)
         parts += ["## Re-planning interval, state track", "", "One trained Viper model per task, executing mu = 1 "
@@ -211,7 +258,9 @@ def write_report(results: Path, dest: Path) -> Path:
             parts.append(f"| {r['policy']} | {r['lr']:g} | {_cell_text(e)} | {r['train_steps']} |")
         parts.append("")
     pngs = curves(rows, dest)
-    parts += ["## Success versus training time", ""] + [f"![{p.stem}]({p.name})" for p in pngs]
+    parts += ["## Success versus training time", ""] + [f"![{p.stem}]({p.name})" for p in pngs] + [""]
+    checkpoints = results.parent / "checkpoints.jsonl"
+    parts += checkpoint_section(load(checkpoints) if checkpoints.is_file() else [], dest)
     out = dest / "report.md"
     out.write_text("\n".join(parts) + "\n")
     return out

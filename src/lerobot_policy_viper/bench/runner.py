@@ -117,30 +117,64 @@ class Training:
 def evaluate(out: Path, cell: Cell, training: Training, data: Path, log, episodes: int = EVAL_EPISODES,
              batch_size: int = 10) -> list[dict]:
     """lerobot-eval of the checkpoint nearest each mark, in each inference mode of the policy."""
-    rows = []
-    for mark in cell.marks:
-        step = training.nearest(mark)
-        for mode, overrides in cell.eval_modes.items():
-            dest = out / "runs" / cell.key / "eval" / f"{step:06d}_{mode}"
-            info_file = dest / "eval_info.json"
-            start = time.perf_counter()
-            if not info_file.is_file():
-                shutil.rmtree(dest, ignore_errors=True)
-                _run([BIN / "lerobot-eval", f"--policy.path={training.checkpoint(step)}", "--policy.device=cpu",
-                      *overrides, "--env.type=viper_aloha", f"--env.task={cell.task}",
-                      f"--env.obs_type={cell.track_spec.obs_type}", f"--env.recording={data}",
-                      f"--eval.n_episodes={episodes}", f"--eval.batch_size={batch_size}",
-                      "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={dest}"], log)
-            info = json.loads(info_file.read_text())
-            agg = info["overall"]
-            n = agg["n_episodes"]
-            k = round(agg["pc_success"] * n / 100)
-            rows.append({"mode": mode, "mark_min": mark, "step": step,
-                         "train_min": round(training.times[str(step)] / 60, 2), "successes": k, "episodes": n,
-                         "success_pct": round(100 * k / n, 1), "wilson95_pct": wilson(k, n),
-                         "avg_max_reward": agg.get("avg_max_reward"), "stage_counts": stage_counts(info),
-                         "eval_wall_s": round(time.perf_counter() - start)})
-    return rows
+    return [{"mode": mode, "mark_min": mark,
+             **evaluate_checkpoint(out, cell, training, training.nearest(mark), mode, data, log, episodes, batch_size)}
+            for mark in cell.marks for mode in cell.eval_modes]
+
+
+def evaluate_checkpoint(out: Path, cell: Cell, training: Training, step: int, mode: str, data: Path, log,
+                        episodes: int = EVAL_EPISODES, batch_size: int = 10) -> dict:
+    """lerobot-eval of one checkpoint in one inference mode, on the held-out seeds (reused from
+    disk if that evaluation has run before)."""
+    dest = out / "runs" / cell.key / "eval" / f"{step:06d}_{mode}"
+    info_file = dest / "eval_info.json"
+    start = time.perf_counter()
+    if not info_file.is_file():
+        shutil.rmtree(dest, ignore_errors=True)
+        _run([BIN / "lerobot-eval", f"--policy.path={training.checkpoint(step)}", "--policy.device=cpu",
+              *cell.eval_modes[mode], "--env.type=viper_aloha", f"--env.task={cell.task}",
+              f"--env.obs_type={cell.track_spec.obs_type}", f"--env.recording={data}",
+              f"--eval.n_episodes={episodes}", f"--eval.batch_size={batch_size}",
+              "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={dest}"], log)
+    info = json.loads(info_file.read_text())
+    agg = info["overall"]
+    n = agg["n_episodes"]
+    k = round(agg["pc_success"] * n / 100)
+    return {"step": step, "train_min": round(training.times[str(step)] / 60, 2), "successes": k, "episodes": n,
+            "success_pct": round(100 * k / n, 1), "wilson95_pct": wilson(k, n),
+            "avg_max_reward": agg.get("avg_max_reward"), "stage_counts": stage_counts(info),
+            "eval_wall_s": round(time.perf_counter() - start)}
+
+
+def checkpoint_curve(out: Path, cell: Cell, curves: Path, note: str, episodes: int = EVAL_EPISODES,
+                     batch_size: int = 10) -> list[dict]:
+    """Every saved checkpoint of a trained cell, in the policy's first inference mode, on the same
+    held-out seeds: how far success moves between neighbouring checkpoints, i.e. the noise of a
+    figure read off one checkpoint. One line per checkpoint is appended to `curves` (JSONL) as it
+    finishes; checkpoints already there, or evaluated on disk (the marks'), are not run again."""
+    training = Training(out, cell)
+    if not training.times:
+        raise FileNotFoundError(f"no trained checkpoints for {cell.key} under {training.dir}")
+    mode = next(iter(cell.eval_modes))
+    done = {(r["cell"], r["mode"], r["step"]) for r in _jsonl(curves)}
+    data = data_dir(out, cell.task, cell.track_spec)
+    lines = []
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    with open(out / "logs" / (cell.key.replace("/", "__") + ".log"), "ab") as log:
+        for step in sorted(map(int, training.times)):
+            if (cell.key, mode, step) in done:
+                continue
+            row = {"cell": cell.key, "mode": mode,
+                   **evaluate_checkpoint(out, cell, training, step, mode, data, log, episodes, batch_size),
+                   "eval_seed": EVAL_SEED, "note": note, "machine": machine(), "commit": commit()}
+            with open(curves, "a") as f:
+                f.write(json.dumps(row) + "\n")
+            lines.append(row)
+    return lines
+
+
+def _jsonl(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
 def stage_counts(info: dict) -> list[int]:
@@ -154,18 +188,14 @@ def stage_counts(info: dict) -> list[int]:
 
 
 def finished_cells(results: Path) -> set[str]:
-    if not results.is_file():
-        return set()
-    return {json.loads(line)["cell"] for line in results.read_text().splitlines() if line.strip()}
+    return {row["cell"] for row in _jsonl(results)}
 
 
 def best_lrs(results: Path) -> dict[str, float]:
     """Per policy, the lr-search value with the highest success at its budget (ties: the higher
     mean max reward); every policy gets the same search, on the same task and budget."""
-    if not results.is_file():
-        return {}
     best = {}
-    for row in map(json.loads, filter(str.strip, results.read_text().splitlines())):
+    for row in _jsonl(results):
         if row["lr"] is None:
             continue
         e = max(row["evals"], key=lambda e: e["mark_min"])

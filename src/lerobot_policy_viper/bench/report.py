@@ -108,37 +108,39 @@ def stages(rows: list[dict], track: str, policies: tuple[str, ...] = BASELINES) 
     return out
 
 
-def curves(rows: list[dict], dest: Path) -> list[Path]:
-    """Per task and track: success versus training wall-clock, every policy and mode."""
+def plot_success(series: list[tuple[str, list[dict]]], title: str, path: Path) -> Path:
+    """One PNG: success % (Wilson 95% bars) versus training wall-clock, one line per labelled
+    series of evaluations (dicts with train_min, success_pct, wilson95_pct)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, pts in series:
+        pts = sorted(pts, key=lambda e: e["train_min"])
+        err = [[e["success_pct"] - e["wilson95_pct"][0] for e in pts], [e["wilson95_pct"][1] - e["success_pct"] for e in pts]]
+        ax.errorbar([e["train_min"] for e in pts], [e["success_pct"] for e in pts], yerr=err, marker="o", capsize=3,
+                    label=label)
+    ax.set(xlabel="training wall-clock (min)", ylabel="success % (Wilson 95%)", ylim=(-2, 102), title=title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def curves(rows: list[dict], dest: Path) -> list[Path]:
+    """Per task and track: success versus training wall-clock, every policy and mode."""
     groups = defaultdict(list)
     for r in rows:
         if r["lr"] is None:
-            groups[(r["task"], r["track"])].append(r)
-    paths = []
-    for (task, track), group in sorted(groups.items()):
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for r in group:
-            for mode in sorted({e["mode"] for e in r["evals"]}):
-                pts = sorted((e for e in r["evals"] if e["mode"] == mode), key=lambda e: e["train_min"])
-                x, y = [e["train_min"] for e in pts], [e["success_pct"] for e in pts]
-                err = [[e["success_pct"] - e["wilson95_pct"][0] for e in pts],
-                       [e["wilson95_pct"][1] - e["success_pct"] for e in pts]]
-                ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=f"{r['policy']} ({mode}) s{r['seed']}")
-        ax.set(xlabel="training wall-clock (min)", ylabel="success % (Wilson 95%)", ylim=(-2, 102),
-               title=f"{task}, {track} track")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        path = dest / f"curve_{task}_{track}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
-    return paths
+            groups[(r["task"], r["track"])] += [(f"{r['policy']} ({mode}) s{r['seed']}",
+                                                 [e for e in r["evals"] if e["mode"] == mode])
+                                                for mode in sorted({e["mode"] for e in r["evals"]})]
+    return [plot_success(series, f"{task}, {track} track", dest / f"curve_{task}_{track}.png")
+            for (task, track), series in sorted(groups.items())]
 
 
 def checkpoint_section(points: list[dict], dest: Path) -> list[str]:
@@ -146,11 +148,6 @@ def checkpoint_section(points: list[dict], dest: Path) -> list[str]:
     figure read off one checkpoint), as a table and one PNG per cell's task and track."""
     if not points:
         return []
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     by_cell = defaultdict(list)
     for p in points:
         by_cell[(p["cell"], p["mode"])].append(p)
@@ -165,23 +162,11 @@ def checkpoint_section(points: list[dict], dest: Path) -> list[str]:
         late = [p["success_pct"] for p in pts if p["train_min"] >= pts[-1]["train_min"] / 2]
         lines.append(f"| {cell} ({mode}) | " + ", ".join(f"{p['train_min']:.1f}: {p['success_pct']:.0f}" for p in pts)
                      + f" | {min(late):.0f} - {max(late):.0f} |")
-        task, track = cell.split("/")[:2]
-        figures[(task, track)].append((cell, mode, pts))
+        task, track, policy = cell.split("/")[:3]
+        figures[(task, track)].append((f"{policy} ({mode})", pts))
     lines.append("")
     for (task, track), series in sorted(figures.items()):
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for cell, mode, pts in series:
-            x, y = [p["train_min"] for p in pts], [p["success_pct"] for p in pts]
-            err = [[p["success_pct"] - p["wilson95_pct"][0] for p in pts], [p["wilson95_pct"][1] - p["success_pct"] for p in pts]]
-            ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=f"{cell.split('/')[2]} ({mode})")
-        ax.set(xlabel="training wall-clock (min)", ylabel="success % (Wilson 95%)", ylim=(-2, 102),
-               title=f"{task}, {track} track: every checkpoint")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        path = dest / f"checkpoints_{task}_{track}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        path = plot_success(series, f"{task}, {track} track: every checkpoint", dest / f"checkpoints_{task}_{track}.png")
         lines += [f"![{path.stem}]({path.name})", ""]
     return lines
 

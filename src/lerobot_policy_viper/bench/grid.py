@@ -105,8 +105,8 @@ POLICIES: dict[str, PolicySpec] = {
                                    for k, v in _VIPER.items()}, s_per_step={"state": 0.8}),
     "viper-proprio-1": PolicySpec("viper-proprio-1", {k: (*v, "--policy.proprio_input_steps=1")
                                                       for k, v in _VIPER.items()}, s_per_step={"state": 0.9}),
-    # The cosine schedule anneals over `--steps`, so its s_per_step is the rate measured on the day the
-    # cell ran (Viper-sized models took 1.18-1.25 s per step that day, against 0.9-1.0 s earlier).
+    # The cosine schedule anneals over `--steps`, so its s_per_step should be the day's rate: 1.2 s is
+    # what Viper-sized models took on 2026-12-15 (1.09-1.25 s; 0.9-1.0 s on earlier days).
     "viper-cosine": PolicySpec("viper-cosine", {k: (*v, "--policy.scheduler=cosine_annealing_with_warmup")
                                                 for k, v in _VIPER.items()}, s_per_step={"state": 1.2},
                                step_headroom=1.0),

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from ..tasks.tasks import TASKS, get_task
 from .grid import ABLATIONS, ATTRIBUTION, BASELINES, COMMON, CONFIGS, POLICIES, REPLANNING
+from .runner import read_jsonl
 from .stats import overlap
 
 
@@ -244,8 +245,7 @@ def write_report(results: Path, dest: Path) -> Path:
         parts.append("")
     pngs = curves(rows, dest)
     parts += ["## Success versus training time", ""] + [f"![{p.stem}]({p.name})" for p in pngs] + [""]
-    checkpoints = results.parent / "checkpoints.jsonl"
-    parts += checkpoint_section(load(checkpoints) if checkpoints.is_file() else [], dest)
+    parts += checkpoint_section(read_jsonl(results.parent / "checkpoints.jsonl"), dest)
     out = dest / "report.md"
     out.write_text("\n".join(parts) + "\n")
     return out

@@ -156,24 +156,24 @@ def checkpoint_curve(out: Path, cell: Cell, curves: Path, note: str, episodes: i
     if not training.times:
         raise FileNotFoundError(f"no trained checkpoints for {cell.key} under {training.dir}")
     mode = next(iter(cell.eval_modes))
-    done = {(r["cell"], r["mode"], r["step"]) for r in _jsonl(curves)}
+    done = {(r["cell"], r["mode"], r["step"]) for r in read_jsonl(curves)}
     data = data_dir(out, cell.task, cell.track_spec)
-    lines = []
+    lines, where = [], {"eval_seed": EVAL_SEED, "note": note, "machine": machine(), "commit": commit()}
     (out / "logs").mkdir(parents=True, exist_ok=True)
     with open(out / "logs" / (cell.key.replace("/", "__") + ".log"), "ab") as log:
         for step in sorted(map(int, training.times)):
             if (cell.key, mode, step) in done:
                 continue
             row = {"cell": cell.key, "mode": mode,
-                   **evaluate_checkpoint(out, cell, training, step, mode, data, log, episodes, batch_size),
-                   "eval_seed": EVAL_SEED, "note": note, "machine": machine(), "commit": commit()}
+                   **evaluate_checkpoint(out, cell, training, step, mode, data, log, episodes, batch_size), **where}
             with open(curves, "a") as f:
                 f.write(json.dumps(row) + "\n")
             lines.append(row)
     return lines
 
 
-def _jsonl(path: Path) -> list[dict]:
+def read_jsonl(path: Path) -> list[dict]:
+    """The lines of a JSONL file ([] if there is none)."""
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
@@ -188,14 +188,14 @@ def stage_counts(info: dict) -> list[int]:
 
 
 def finished_cells(results: Path) -> set[str]:
-    return {row["cell"] for row in _jsonl(results)}
+    return {row["cell"] for row in read_jsonl(results)}
 
 
 def best_lrs(results: Path) -> dict[str, float]:
     """Per policy, the lr-search value with the highest success at its budget (ties: the higher
     mean max reward); every policy gets the same search, on the same task and budget."""
     best = {}
-    for row in _jsonl(results):
+    for row in read_jsonl(results):
         if row["lr"] is None:
             continue
         e = max(row["evals"], key=lambda e: e["mark_min"])

@@ -30,8 +30,8 @@ def test_the_wall_clock_budget_not_the_step_calibration_ends_training(tmp_path):
     viper = Training(tmp_path, Cell("TransferCube-v0", "viper", "state"))
     assert viper.save_every == round(2.5 * 60 / 0.9) == 167
     assert viper.total_steps == 167 * 12 and viper.total_steps * 0.9 >= 1.5 * 20 * 60
-    cosine = Training(tmp_path, Cell("TransferCube-v0", "viper-cosine", "state"))  # calibrated at 1.2 s/step
-    assert cosine.save_every == 125 and cosine.total_steps == 125 * 8 == 20 * 60 / 1.2
+    cosine = Training(tmp_path, Cell("TransferCube-v0", "viper-cosine", "state"))  # calibrated at 1.0 s/step
+    assert cosine.save_every == 150 and cosine.total_steps == 150 * 8 == 20 * 60 / 1.0
     viper.dir.mkdir(parents=True)
     viper.times_file.write_text(json.dumps({"167": 100.0, "1336": 900.0}))
     assert not viper.done()  # the calibrated step count reached at 15 min: the budget is not spent

@@ -2,6 +2,7 @@
 cell end to end (viper-record -> lerobot-train -> lerobot-eval) at toy scale."""
 
 import json
+from pathlib import Path
 
 import pytest
 from helpers import SMALL
@@ -58,6 +59,7 @@ def test_grids_cover_the_issue_and_share_cells_once():
                            "viper-cosine", "act-no-vae"}
     no_vae = Cell("TransferCube-v0", "act-no-vae", "state")
     assert "--policy.use_vae=false" in no_vae.train_flags() and set(no_vae.eval_modes) == {"chunk", "ensemble"}
+    assert Training(Path("unused"), no_vae).total_steps * 0.21 > 1.4 * 20 * 60  # its own step time, not ACT's
     assert "--policy.proprio_input_steps=1" in Cell("TransferCube-v0", "viper-proprio-1", "state").train_flags()
     replanning = grid("replanning")  # inference-only: evaluates each task's trained Viper at mu = 5 and 50
     assert {(c.task, c.policy) for c in replanning} == {(t, p) for t in grid_mod.TASKS for p in ("viper-mu5", "viper-chunked")}

@@ -111,11 +111,12 @@ POLICIES: dict[str, PolicySpec] = {
     "viper-cosine": PolicySpec("viper-cosine", {k: (*v, "--policy.scheduler=cosine_annealing_with_warmup")
                                                 for k, v in _VIPER.items()}, s_per_step={"state": 1.0},
                                step_headroom=1.0),
-    # ACT's side of the attribution: its conditional-VAE objective (kl_weight 10) switched off.
+    # ACT's side of the attribution: its conditional-VAE objective (kl_weight 10) switched off. Without
+    # the VAE encoder (4 layers over the 50 actions) a state-track step took 0.21 s on 2026-12-15, not ACT's 0.5.
     "act-no-vae": PolicySpec(
         "act-no-vae", {"state": (*_ACT, "--policy.use_vae=false", "--batch_size=32")},
         eval_modes={"chunk": (), "ensemble": ("--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=0.01")},
-        s_per_step={"state": 0.5}, lr_flags=("--policy.optimizer_lr={lr}", "--policy.optimizer_lr_backbone={lr}")),
+        s_per_step={"state": 0.21}, lr_flags=("--policy.optimizer_lr={lr}", "--policy.optimizer_lr_backbone={lr}")),
     "viper-chunked": PolicySpec("viper-chunked", _VIPER, eval_modes={"mu50": ("--policy.n_action_steps=50",)},
                                 s_per_step={"state": 0.9}, trains_as="viper"),
     "viper-mu5": PolicySpec("viper-mu5", _VIPER, eval_modes={"mu5": ("--policy.n_action_steps=5",)},

@@ -95,10 +95,22 @@ class Training:
             if self.done():  # the budget's last checkpoint is written
                 proc.terminate()
                 proc.wait()
-                return
-        self._note(times, offset, start)
-        if proc.returncode:
-            raise RuntimeError(f"lerobot-train failed with exit code {proc.returncode}; see {log.name}")
+                break
+        else:
+            self._note(times, offset, start)
+            if proc.returncode:
+                raise RuntimeError(f"lerobot-train failed with exit code {proc.returncode}; see {log.name}")
+        self._warn_if_out_of_steps(log)
+
+    def _warn_if_out_of_steps(self, log) -> None:
+        """Say so when `--steps` ran out before the wall-clock budget: the calibration was too slow."""
+        trained_min = max(self.times.values()) / 60
+        if self.cell.spec.step_headroom > 1 and trained_min < self.cell.budget - self.cell.track_spec.save_min:
+            msg = (f"warning: {self.cell.key} ran out of its {self.total_steps} steps after {trained_min:.1f} of its "
+                   f"{self.cell.budget:g} min: its s_per_step ({self.cell.spec.s_per_step[self.cell.track]}) is too "
+                   f"high for this machine; the last checkpoint stands for the budget's marks")
+            print(msg, file=sys.stderr)
+            log.write((msg + "\n").encode())
 
     def _note(self, times: dict, offset: float, start: float) -> None:
         ckpts = self.dir / "train" / "checkpoints"

@@ -93,7 +93,8 @@ def test_report_from_the_results_file_alone(tmp_path):
     rows = [_row("TransferCube-v0", "viper", 88), _row("TransferCube-v0", "act", 20, mode="chunk"),
             _row("TransferCube-v0", "act", 84, mode="ensemble"), _row("TransferCube-v0", "dp", 10, stages=False),
             _row("TransferCube-v0", "viper-actions-only", 70), _row("TransferCube-v0", "viper-mu5", 40, mode="mu5"),
-            _row("TransferCube-v0", "viper", 40, lr=3e-4), _row("TransferCube-v0", "viper", 60, lr=1e-4)]
+            _row("TransferCube-v0", "viper", 40, lr=3e-4), _row("TransferCube-v0", "viper", 60, lr=1e-4),
+            _row("TransferCube-v0", "act-no-vae", 2, mode="chunk"), _row("TransferCube-v0", "act-no-vae", 70, mode="ensemble")]
     rows[0]["lr_from_search"] = 3e-4
     results = tmp_path / "results.jsonl"
     results.write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -122,6 +123,11 @@ def test_report_from_the_results_file_alone(tmp_path):
     # Viper's variants are compared with it in their own sections, not with the baselines.
     table1 = report.split("## Table II")[0]
     assert "viper-actions-only" not in table1 and "viper-mu5" not in table1
+    # An ACT variant is measured against ACT in the same mode, with ACT's rows beside it.
+    attribution = report.split("## Attribution")[1].split("\n## ")[0]
+    assert "act (chunk) 20% vs act-no-vae (chunk) 2%: act (chunk) better." in attribution
+    assert "act (ensemble) 84% vs act-no-vae (ensemble) 70%: no measurable difference." in attribution
+    assert "| act (chunk) | 20% [11, 33]" in attribution and "Viper 88% vs act-no-vae" not in report
     replanning = report.split("## Re-planning interval, state track")[1].split("\n## ")[0]
     assert "| viper-mu5 (mu5) | 40% [28, 54]" in replanning and "| viper (default) | 88%" in replanning
     assert "Viper 88% vs viper-mu5 (mu5) 40%: Viper better" in replanning and "act (" not in replanning
@@ -134,9 +140,19 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert "--config_path=configs/viper_cpu_state.json" in report and str(grid_mod.CONFIGS) not in report
     assert "`; evaluated default: as trained. Learning rate from the search: 0.0003." in report
     assert "evaluated chunk: as trained; mu1: --policy.n_action_steps=1; ensemble:" in report
-    assert "| 8: TransferCube-v0/state/viper/seed0, " in report and "| not recorded | not recorded | test |" in report
+    assert "| 10: TransferCube-v0/state/viper/seed0, " in report and "| not recorded | not recorded | test |" in report
     png = (tmp_path / "out" / "curve_TransferCube-v0_state.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_timing_refuses_results_whose_models_are_not_on_disk(tmp_path, capsys):
+    results = tmp_path / "results.jsonl"
+    results.write_text(json.dumps(_row("TransferCube-v0", "viper", 88)) + "\n")
+    with pytest.raises(FileNotFoundError, match=r"1 final checkpoints .* TransferCube-v0/state/viper/seed0: "):
+        timing(tmp_path, results, "test")
+    assert main(["timing", "--out", str(tmp_path), "--results", str(results)]) == 2
+    assert "a fresh clone keeps the results, not the models" in capsys.readouterr().err
+    assert not (tmp_path / "timing.json").exists()  # the last run's ratios stay
 
 
 def test_report_shows_every_checkpoint_of_a_cell_and_its_spread(tmp_path):

@@ -15,7 +15,8 @@ import sys
 from pathlib import Path
 
 from .grid import POLICIES, grid
-from .runner import Training, best_lrs, checkpoint_curve, commit, data_dir, finished_cells, machine, run_cell
+from .runner import (Training, best_lrs, checkpoint_curve, commit, data_dir, finished_cells, machine, read_jsonl,
+                     run_cell)
 
 
 def plan(cells, done: set[str]) -> str:
@@ -37,13 +38,16 @@ def timing(out: Path, results: Path, note: str, steps: int = 200) -> Path:
     from .grid import Cell
     from .timing import ms_per_action
 
-    rows = [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
+    rows = [r for r in read_jsonl(results) if r["lr"] is None and r["seed"] == 0]
+    checkpoints = [Training(out, Cell(r["task"], r["policy"], r["track"], r["seed"])).checkpoint(r["train_steps"])
+                   for r in rows]
+    missing = [f"{r['cell']}: {c}" for r, c in zip(rows, checkpoints, strict=True) if not c.is_dir()]
+    if missing:  # all in one process or none: a partial run would overwrite the ratios of the last one
+        raise FileNotFoundError(f"{len(missing)} final checkpoints of {results} are not under {out} (a fresh clone "
+                                "keeps the results, not the models): " + "; ".join(missing[:3]))
     measured = {}
-    for r in rows:
-        if r["lr"] is not None or r["seed"] != 0:
-            continue
+    for r, ckpt in zip(rows, checkpoints, strict=True):
         cell = Cell(r["task"], r["policy"], r["track"], r["seed"])
-        ckpt = Training(out, cell).checkpoint(r["train_steps"])
         for mode, overrides in POLICIES[r["policy"]].eval_modes.items():
             key = f"{r['policy']}/{mode}/{r['track']}"
             if key in measured:

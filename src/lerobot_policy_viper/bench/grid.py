@@ -56,6 +56,8 @@ class PolicySpec:
             wall-clock budget, not the calibration, ends training (a policy faster than its
             s_per_step still trains for the whole budget). 1.0 for schedules that decay over
             `--steps` (cosine): they then anneal to zero at the budget's calibrated step count.
+        compare_to: the policy the report's verdicts measure this one against (a baseline against
+            Viper, a Viper variant against Viper, an ACT variant against ACT, mode by mode).
     """
 
     name: str
@@ -65,6 +67,7 @@ class PolicySpec:
     lr_flags: tuple[str, ...] = ("--policy.optimizer_lr={lr}",)
     trains_as: str | None = None
     step_headroom: float = 1.5
+    compare_to: str = "viper"
 
 
 COMMON = ("--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=2",
@@ -116,7 +119,8 @@ POLICIES: dict[str, PolicySpec] = {
     "act-no-vae": PolicySpec(
         "act-no-vae", {"state": (*_ACT, "--policy.use_vae=false", "--batch_size=32")},
         eval_modes={"chunk": (), "ensemble": ("--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=0.01")},
-        s_per_step={"state": 0.21}, lr_flags=("--policy.optimizer_lr={lr}", "--policy.optimizer_lr_backbone={lr}")),
+        s_per_step={"state": 0.21}, lr_flags=("--policy.optimizer_lr={lr}", "--policy.optimizer_lr_backbone={lr}"),
+        compare_to="act"),
     "viper-chunked": PolicySpec("viper-chunked", _VIPER, eval_modes={"mu50": ("--policy.n_action_steps=50",)},
                                 s_per_step={"state": 0.9}, trains_as="viper"),
     "viper-mu5": PolicySpec("viper-mu5", _VIPER, eval_modes={"mu5": ("--policy.n_action_steps=5",)},

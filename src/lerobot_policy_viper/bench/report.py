@@ -66,26 +66,35 @@ def _mean(values: list[float]) -> str:
 
 
 def comparisons(rows: list[dict], track: str, against: tuple[str, ...] = BASELINES) -> list[str]:
-    """Plain statements: Viper against every mode of the policies `against`, per task, at the budget."""
+    """Plain statements, per task at the budget: every mode of the policies `against` measured against
+    the policy it is compared to (`PolicySpec.compare_to`: Viper in its first mode, or an ACT variant
+    against ACT in the same mode), same training seed."""
     out = []
     for task in TASKS:
-        viper = [r for r in rows if r["task"] == task and r["track"] == track and r["policy"] == "viper" and r["lr"] is None]
-        if not viper:
-            continue
-        v = final_eval(viper[0], viper[0]["evals"][0]["mode"])
-        for r in rows:
-            if r["task"] != task or r["track"] != track or r["policy"] not in against or r["policy"] == "viper" \
-                    or r["lr"] is not None:
-                continue
-            for mode in sorted({e["mode"] for e in r["evals"]}):
+        here = [r for r in rows if r["task"] == task and r["track"] == track and r["lr"] is None]
+        for r in sorted((r for r in here if r["policy"] in against), key=lambda r: (r["seed"], against.index(r["policy"]))):
+            base = POLICIES[r["policy"]].compare_to
+            for mode in sorted({e["mode"] for e in r["evals"]}) if r["policy"] != base else ():
+                b = _reference(here, base, r["seed"], None if base == "viper" else mode)
+                if b is None:
+                    continue
                 o = final_eval(r, mode)
-                if overlap(v["wilson95_pct"], o["wilson95_pct"]):
+                label = "Viper" if base == "viper" else f"{base} ({mode})"
+                if overlap(b["wilson95_pct"], o["wilson95_pct"]):
                     verdict = "no measurable difference"
                 else:
-                    verdict = "Viper better" if v["success_pct"] > o["success_pct"] else "Viper worse"
-                out.append(f"- {task}, {track}: Viper {v['success_pct']:.0f}% vs {r['policy']} ({mode}) "
+                    verdict = f"{label} better" if b["success_pct"] > o["success_pct"] else f"{label} worse"
+                out.append(f"- {task}, {track}: {label} {b['success_pct']:.0f}% vs {r['policy']} ({mode}) "
                            f"{o['success_pct']:.0f}%: {verdict}.")
     return out
+
+
+def _reference(rows: list[dict], policy: str, seed: int, mode: str | None) -> dict | None:
+    """The final evaluation of `policy` (same seed) in `mode`, or in its first mode if None."""
+    for r in rows:
+        if r["policy"] == policy and r["seed"] == seed and (e := final_eval(r, mode or r["evals"][0]["mode"])):
+            return e
+    return None
 
 
 def stages(rows: list[dict], track: str, policies: tuple[str, ...] = BASELINES) -> list[str]:
@@ -224,12 +233,13 @@ def write_report(results: Path, dest: Path) -> Path:
             reached = stages(rows, track)
             if reached:
                 parts += [f"### How far the episodes got, {track} track", "", *reached]
-    for title, policies in (("Table II layout (ablations), state track", ("viper", *ABLATIONS)),
-                            ("Attribution (each ingredient switched alone), state track", ("viper", *ATTRIBUTION))):
-        t = table(rows, "state", policies, timing) if any(r["policy"] in policies[1:] for r in rows) else ""
-        if t:
-            parts += [f"## {title}", "", t, "", *comparisons(rows, "state", policies[1:]), "",
-                      *stages(rows, "state", policies)]
+    for title, references, variants in (("Table II layout (ablations), state track", ("viper",), ABLATIONS),
+                                        ("Attribution (each ingredient switched alone), state track", ("viper", "act"),
+                                         ATTRIBUTION)):
+        if any(r["policy"] in variants for r in rows):
+            policies = (*references, *variants)
+            parts += [f"## {title}", "", table(rows, "state", policies, timing), "",
+                      *comparisons(rows, "state", variants), "", *stages(rows, "state", policies)]
     if any(r["policy"] in REPLANNING for r in rows):
         policies = ("viper", *REPLANNING)
         parts += ["## Re-planning interval, state track", "", "One trained Viper model per task, executing mu = 1 "

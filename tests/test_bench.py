@@ -38,6 +38,15 @@ def test_the_wall_clock_budget_not_the_step_calibration_ends_training(tmp_path):
     assert not viper.done()  # the calibrated step count reached at 15 min: the budget is not spent
     viper.times_file.write_text(json.dumps({"167": 100.0, "1503": 1201.0}))
     assert viper.done()
+    # A policy far faster than its calibration runs out of --steps before the budget: said, not hidden.
+    log = tmp_path / "cell.log"
+    with open(log, "ab") as f:
+        viper._warn_if_out_of_steps(f)  # the budget was spent: nothing to say
+        viper.times_file.write_text(json.dumps({"167": 100.0, str(viper.total_steps): 780.0}))
+        viper._warn_if_out_of_steps(f)
+    assert log.read_text().splitlines() == [
+        f"warning: TransferCube-v0/state/viper/seed0 ran out of its {viper.total_steps} steps after 13.0 of its 20 min: "
+        "its s_per_step (0.9) is too high for this machine; the last checkpoint stands for the budget's marks"]
 
 
 def test_grids_cover_the_issue_and_share_cells_once():

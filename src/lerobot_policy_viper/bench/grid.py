@@ -110,7 +110,7 @@ POLICIES: dict[str, PolicySpec] = {
                                                       for k, v in _VIPER.items()}, s_per_step={"state": 0.9}),
     # The cosine schedule anneals over `--steps`, so its s_per_step should be the day's rate. 1.0 s is what
     # the cosine run itself took over its first 250 steps on 2026-12-15 (earlier days: 0.9-1.4 s); with the
-    # 1.2 s of the day before it would have annealed to zero at 17 of its 20 minutes.
+    # 1.2 s of the previous session it would have annealed to zero at 17 of its 20 minutes.
     "viper-cosine": PolicySpec("viper-cosine", {k: (*v, "--policy.scheduler=cosine_annealing_with_warmup")
                                                 for k, v in _VIPER.items()}, s_per_step={"state": 1.0},
                                step_headroom=1.0),

@@ -104,7 +104,7 @@ class Training:
 
     def _warn_if_out_of_steps(self, log) -> None:
         """Say so when `--steps` ran out before the wall-clock budget: the calibration was too slow."""
-        trained_min = max(self.times.values()) / 60
+        trained_min = max(self.times.values(), default=0.0) / 60
         if self.cell.spec.step_headroom > 1 and trained_min < self.cell.budget - self.cell.track_spec.save_min:
             msg = (f"warning: {self.cell.key} ran out of its {self.total_steps} steps after {trained_min:.1f} of its "
                    f"{self.cell.budget:g} min: its s_per_step ({self.cell.spec.s_per_step[self.cell.track]}) is too "

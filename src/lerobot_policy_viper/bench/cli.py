@@ -39,15 +39,14 @@ def timing(out: Path, results: Path, note: str, steps: int = 200) -> Path:
     from .timing import ms_per_action
 
     rows = [r for r in read_jsonl(results) if r["lr"] is None and r["seed"] == 0]
-    checkpoints = [Training(out, Cell(r["task"], r["policy"], r["track"], r["seed"])).checkpoint(r["train_steps"])
-                   for r in rows]
+    cells = [Cell(r["task"], r["policy"], r["track"], r["seed"]) for r in rows]
+    checkpoints = [Training(out, cell).checkpoint(r["train_steps"]) for r, cell in zip(rows, cells, strict=True)]
     missing = [f"{r['cell']}: {c}" for r, c in zip(rows, checkpoints, strict=True) if not c.is_dir()]
     if missing:  # all in one process or none: a partial run would overwrite the ratios of the last one
         raise FileNotFoundError(f"{len(missing)} final checkpoints of {results} are not under {out} (a fresh clone "
                                 "keeps the results, not the models): " + "; ".join(missing[:3]))
     measured = {}
-    for r, ckpt in zip(rows, checkpoints, strict=True):
-        cell = Cell(r["task"], r["policy"], r["track"], r["seed"])
+    for r, cell, ckpt in zip(rows, cells, checkpoints, strict=True):
         for mode, overrides in POLICIES[r["policy"]].eval_modes.items():
             key = f"{r['policy']}/{mode}/{r['track']}"
             if key in measured:

@@ -17,10 +17,6 @@ from .runner import read_jsonl
 from .stats import overlap
 
 
-def load(results: Path) -> list[dict]:
-    return [json.loads(line) for line in results.read_text().splitlines() if line.strip()]
-
-
 def final_eval(row: dict, mode: str) -> dict | None:
     """The evaluation at the largest mark (the cell's budget) in `mode`."""
     evals = [e for e in row["evals"] if e["mode"] == mode]
@@ -218,7 +214,9 @@ def timing_note(measured: dict) -> list[str]:
 
 def write_report(results: Path, dest: Path) -> Path:
     """report.md and the PNGs in `dest`, from `results` and the `timing.json` beside it (if any)."""
-    rows = load(results)
+    if not results.is_file():
+        raise FileNotFoundError(f"no results file {results}: run `viper-bench run` first")
+    rows = read_jsonl(results)
     timing_file = results.parent / "timing.json"
     measured = json.loads(timing_file.read_text()) if timing_file.is_file() else {}
     timing = measured.get("ms_per_action", {})

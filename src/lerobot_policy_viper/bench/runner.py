@@ -32,6 +32,11 @@ def data_dir(out: Path, task: str, track) -> Path:
     return out / "data" / f"{task}_{size}"
 
 
+# The recorder gives the same dataset whatever the number of workers; one per core halves a camera
+# recording (~15 s per 96x128 episode with one).
+RECORD_WORKERS = min(2, os.cpu_count() or 1)
+
+
 def record(out: Path, cell: Cell, log, demos: int = DEMOS) -> Path:
     """The cell's demonstrations (recorded once per task and track, then reused)."""
     root = data_dir(out, cell.task, cell.track_spec)
@@ -39,7 +44,7 @@ def record(out: Path, cell: Cell, log, demos: int = DEMOS) -> Path:
         return root
     size = "none" if cell.track_spec.image_size is None else "{}x{}".format(*cell.track_spec.image_size)
     _run([BIN / "viper-record", "--task", cell.task, "--episodes", str(demos), "--root", root, "--image-size", size,
-          "--seed", "0"], log)
+          "--seed", "0", "--workers", str(RECORD_WORKERS)], log)
     return root
 
 

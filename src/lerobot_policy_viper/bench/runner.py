@@ -32,8 +32,8 @@ def data_dir(out: Path, task: str, track) -> Path:
     return out / "data" / f"{task}_{size}"
 
 
-# The recorder gives the same dataset whatever the number of workers; one per core halves a camera
-# recording (~15 s per 96x128 episode with one).
+# The recorder gives the same dataset whatever the number of workers (tested), so use the cores:
+# with one worker a 96x128 Transfer Cube recording took ~15 s per episode here.
 RECORD_WORKERS = min(2, os.cpu_count() or 1)
 
 

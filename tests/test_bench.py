@@ -11,8 +11,8 @@ from lerobot_policy_viper.bench import grid as grid_mod
 from lerobot_policy_viper.bench.cli import main, timing
 from lerobot_policy_viper.bench.grid import POLICIES, Cell, PolicySpec, Track, grid
 from lerobot_policy_viper.bench.report import write_report
-from lerobot_policy_viper.bench.runner import (Training, best_lrs, checkpoint_curve, evaluate, finished_cells, run_cell,
-                                               stage_counts)
+from lerobot_policy_viper.bench.runner import (Training, best_lrs, checkpoint_curve, evaluate, finished_cells,
+                                               read_jsonl, run_cell, stage_counts)
 from lerobot_policy_viper.bench.stats import overlap, wilson
 
 
@@ -192,6 +192,22 @@ def test_checkpoints_command_names_a_selection_that_matches_no_finished_cell(tmp
         checkpoint_curve(tmp_path, Cell("TransferCube-v0", "viper-horizon1", "state"), tmp_path / "c.jsonl", "test")
 
 
+def test_probe_times_a_fixed_workload_and_the_report_shows_the_days_speed(tmp_path, capsys):
+    results = tmp_path / "results.jsonl"
+    results.write_text(json.dumps(_row("TransferCube-v0", "viper", 88)) + "\n")  # a cell from before the probe
+    assert "## Machine speed" not in write_report(results, tmp_path / "out").read_text()
+    assert main(["probe", "--note", "test", "--results", str(results)]) == 0
+    assert "s per ResNet-18 training step (batch 8, 96x128)" in capsys.readouterr().out
+    (line,) = read_jsonl(tmp_path / "probes.jsonl")
+    assert 0 < line["probe_s"] < 60 and line["note"] == "test" and "CPU cores" in line["machine"]
+    row = _row("TransferCube-v0", "act", 20, mode="chunk")
+    row["probe_s"] = 0.25
+    results.write_text(json.dumps(row) + "\n")
+    section = write_report(results, tmp_path / "out").read_text().split("## Machine speed")[1].split("\n## ")[0]
+    assert "| TransferCube-v0/state/act/seed0 | 0.250 | 0.60 | 2.4 |" in section
+    assert f"| {line['time']} | {line['probe_s']:.3f} | test |" in section
+
+
 def test_stage_counts_read_lerobot_evals_per_episode_max_rewards():
     info = {"per_task": [{"metrics": {"max_rewards": [4.0, 2.0, 0.0, 4.0]}}, {"metrics": {"max_rewards": [3.0]}}]}
     assert stage_counts(info) == [1, 0, 1, 1, 2]
@@ -212,7 +228,7 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
     assert all(e["episodes"] == 2 and 0 <= e["success_pct"] <= 100 for e in row["evals"])
     assert all(sum(e["stage_counts"]) == 2 and e["stage_counts"][-1] == e["successes"] for e in row["evals"])
     assert row["train_s"] >= 0.3 * 60 * 0.5 and row["s_per_step"] > 0 and row["policy_type"] == "viper"
-    assert "CPU cores" in row["machine"] and row["note"] == "test"
+    assert "CPU cores" in row["machine"] and row["note"] == "test" and row["probe_s"] > 0
     assert finished_cells(results) == {cell.key}
     # Resuming: the finished training is not run again, nor are the evaluations already on disk.
     commands = (tmp_path / "runs" / cell.key / "command.txt").read_text()

@@ -4,6 +4,7 @@
     viper-bench run --grid state --out outputs/bench                # run (resumes where it stopped)
     viper-bench timing --out outputs/bench --note "..."             # ms per action, one process
     viper-bench checkpoints --grid ablations --only Insertion       # every checkpoint of finished cells
+    viper-bench probe --note "..."                                  # how fast the machine is today
     viper-bench report --out outputs/bench --dest benchmarks/results/bench
 
 Grids: lr-search, state, camera, ablations, attribution, replanning, all (see `bench/grid.py`).
@@ -62,6 +63,19 @@ def timing(out: Path, results: Path, note: str, steps: int = 200) -> Path:
     return dest
 
 
+def probe(results: Path, note: str) -> dict:
+    """The machine's speed now (`probe.speed_probe`), appended to `probes.jsonl` beside the results."""
+    import datetime
+
+    from .probe import speed_probe
+
+    line = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "probe_s": speed_probe(),
+            "machine": machine(), "commit": commit(), "note": note}
+    with open(results.parent / "probes.jsonl", "a") as f:
+        f.write(json.dumps(line) + "\n")
+    return line
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="viper-bench", description=__doc__.split("\n")[0])
     sub = ap.add_subparsers(dest="command", required=True)
@@ -79,9 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--grid", default="state")
     c.add_argument("--only", default=None, help="only cells whose key contains this text")
     c.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
+    pr = sub.add_parser("probe", help="time a fixed workload (a ResNet-18 step on 8 frames): is the machine slow "
+                        "today? Appended to probes.jsonl beside the results")
+    pr.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     rep = sub.add_parser("report", help="tables and plots from the results file")
     rep.add_argument("--dest", type=Path, default=Path("benchmarks/results/bench"))
-    for p in (r, t, c, rep):
+    for p in (r, t, c, pr, rep):
         p.add_argument("--out", type=Path, default=Path("outputs/bench"), help="data, checkpoints, eval logs")
         p.add_argument("--results", type=Path, default=Path("benchmarks/results/bench/results.jsonl"),
                        help="finished cells (JSONL, one line per cell): committed, so a run resumes from a fresh "
@@ -114,6 +131,11 @@ def main(argv: list[str] | None = None) -> int:
                 for line in checkpoint_curve(args.out, cell, results.parent / "checkpoints.jsonl", args.note):
                     print(f"{cell.key} step {line['step']} ({line['train_min']:g} min): {line['success_pct']:.0f}%",
                           flush=True)
+        elif args.command == "probe":
+            results.parent.mkdir(parents=True, exist_ok=True)
+            line = probe(results, args.note)
+            print(f"probe: {line['probe_s']:g} s per ResNet-18 training step (batch 8, 96x128); cells record the "
+                  f"same figure as probe_s")
         elif args.command == "timing":
             print(f"wrote {timing(args.out, results, args.note, args.steps)}")
         else:

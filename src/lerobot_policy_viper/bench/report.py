@@ -177,6 +177,26 @@ def checkpoint_section(points: list[dict], dest: Path) -> list[str]:
     return lines
 
 
+def speed_section(rows: list[dict], probes: list[dict]) -> list[str]:
+    """The machine's speed as each cell started (its `probe_s`) beside the cell's s/step, and the
+    `viper-bench probe` lines: how much of a difference in steps is the day's, not the policy's."""
+    cells = [r for r in rows if r.get("probe_s") is not None]
+    if not cells and not probes:
+        return []
+    lines = ["## Machine speed", "", "Seconds per step of a fixed workload (a ResNet-18 training step on 8 frames of "
+             "96x128, `src/lerobot_policy_viper/bench/probe.py`), timed as each cell started and by `viper-bench "
+             "probe`. A wall-clock budget buys fewer steps on a slower day: a cell's s/step over its probe is what "
+             "compares across days.", ""]
+    if cells:
+        lines += ["| cell | probe s | train s/step | s/step over probe |", "|---|---|---|---|"]
+        lines += [f"| {r['cell']} | {r['probe_s']:.3f} | {r['s_per_step']:.2f} | {r['s_per_step'] / r['probe_s']:.1f} |"
+                  for r in cells] + [""]
+    if probes:
+        lines += ["| time (UTC) | probe s | what else shared the machine |", "|---|---|---|"]
+        lines += [f"| {p['time']} | {p['probe_s']:.3f} | {p['note']} |" for p in probes] + [""]
+    return lines
+
+
 def configurations(rows: list[dict]) -> list[str]:
     """What each policy trained with (its lerobot-train flags per track, paths relative to the
     project), its evaluated inference modes, and where and beside what the cells ran."""
@@ -243,6 +263,7 @@ def write_report(results: Path, dest: Path) -> Path:
         parts += ["## Re-planning interval, state track", "", "One trained Viper model per task, executing mu = 1 "
                   "(viper), 5 or 50 of its predicted actions per plan.", "", table(rows, "state", policies, timing), "",
                   *comparisons(rows, "state", REPLANNING), "", *stages(rows, "state", policies)]
+    parts += speed_section(rows, read_jsonl(results.parent / "probes.jsonl"))
     parts += configurations(rows)
     lr_rows = [r for r in rows if r["lr"] is not None]
     if lr_rows:

@@ -227,6 +227,9 @@ def run_cell(out: Path, cell: Cell, results: Path, note: str, lr: float | None =
     """Record, train (at `lr`, the lr search's choice, if given), evaluate one cell and append it
     to `results`; returns its line."""
     (out / "logs").mkdir(parents=True, exist_ok=True)
+    from .probe import speed_probe  # torch: not needed for a dry run
+
+    probe_s = speed_probe()  # before anything of the cell runs: the day's speed, beside its s/step
     with open(out / "logs" / (cell.key.replace("/", "__") + ".log"), "ab") as log:
         data = record(out, cell, log, demos)
         training = Training(out, cell)
@@ -238,7 +241,7 @@ def run_cell(out: Path, cell: Cell, results: Path, note: str, lr: float | None =
     row = {"cell": cell.key, "task": cell.task, "policy": cell.policy, "track": cell.track, "seed": cell.seed,
            "lr": cell.lr, "lr_from_search": lr, "budget_min": cell.budget, "train_steps": last, "train_s": times[str(last)],
            "s_per_step": round(times[str(last)] / last, 3),
-           "samples_per_s": round(last * config_batch(training) / times[str(last)], 2),
+           "samples_per_s": round(last * config_batch(training) / times[str(last)], 2), "probe_s": probe_s,
            "policy_type": config.get("type"), "evals": evals, "eval_seed": EVAL_SEED, "note": note,
            "machine": machine(), "commit": commit()}
     with open(results, "a") as f:

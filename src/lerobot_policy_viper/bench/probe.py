@@ -1,7 +1,7 @@
 """How fast this machine is right now: a fixed workload, timed before every cell.
 
 This machine's speed varies between days (the same camera training step took 2.6 s on one day
-and 6.0 s on another, with nothing else running), so a wall-clock budget buys different numbers
+and 6.3 s on another, with nothing else running), so a wall-clock budget buys different numbers
 of steps on different days. Every cell records this figure beside its s/step, and
 `viper-bench probe` prints it before a cell is started, so a slow day can be told from a slow
 policy.

@@ -226,10 +226,10 @@ def run_cell(out: Path, cell: Cell, results: Path, note: str, lr: float | None =
              episodes: int = EVAL_EPISODES, eval_batch: int = 10) -> dict:
     """Record, train (at `lr`, the lr search's choice, if given), evaluate one cell and append it
     to `results`; returns its line."""
-    (out / "logs").mkdir(parents=True, exist_ok=True)
-    from .probe import speed_probe  # torch: not needed for a dry run
+    from .probe import speed_probe  # imports torch, which a dry run does not need
 
     probe_s = speed_probe()  # before anything of the cell runs: the day's speed, beside its s/step
+    (out / "logs").mkdir(parents=True, exist_ok=True)
     with open(out / "logs" / (cell.key.replace("/", "__") + ".log"), "ab") as log:
         data = record(out, cell, log, demos)
         training = Training(out, cell)

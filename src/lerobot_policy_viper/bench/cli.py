@@ -16,8 +16,8 @@ import sys
 from pathlib import Path
 
 from .grid import POLICIES, grid
-from .runner import (Training, best_lrs, checkpoint_curve, commit, data_dir, finished_cells, machine, read_jsonl,
-                     run_cell)
+from .runner import (Training, append_jsonl, best_lrs, checkpoint_curve, commit, data_dir, finished_cells, machine,
+                     read_jsonl, run_cell)
 
 
 def plan(cells, done: set[str]) -> str:
@@ -71,8 +71,7 @@ def probe(results: Path, note: str) -> dict:
 
     line = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "probe_s": speed_probe(),
             "machine": machine(), "commit": commit(), "note": note}
-    with open(results.parent / "probes.jsonl", "a") as f:
-        f.write(json.dumps(line) + "\n")
+    append_jsonl(results.parent / "probes.jsonl", line)
     return line
 
 

@@ -183,8 +183,7 @@ def checkpoint_curve(out: Path, cell: Cell, curves: Path, note: str, episodes: i
                 continue
             row = {"cell": cell.key, "mode": mode,
                    **evaluate_checkpoint(out, cell, training, step, mode, data, log, episodes, batch_size), **where}
-            with open(curves, "a") as f:
-                f.write(json.dumps(row) + "\n")
+            append_jsonl(curves, row)
             lines.append(row)
     return lines
 
@@ -192,6 +191,12 @@ def checkpoint_curve(out: Path, cell: Cell, curves: Path, note: str, episodes: i
 def read_jsonl(path: Path) -> list[dict]:
     """The lines of a JSONL file ([] if there is none)."""
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+
+
+def append_jsonl(path: Path, line: dict) -> None:
+    """One line appended to a JSONL file (cell by cell, so an interrupted run keeps what finished)."""
+    with open(path, "a") as f:
+        f.write(json.dumps(line) + "\n")
 
 
 def stage_counts(info: dict) -> list[int]:
@@ -244,8 +249,7 @@ def run_cell(out: Path, cell: Cell, results: Path, note: str, lr: float | None =
            "samples_per_s": round(last * config_batch(training) / times[str(last)], 2), "probe_s": probe_s,
            "policy_type": config.get("type"), "evals": evals, "eval_seed": EVAL_SEED, "note": note,
            "machine": machine(), "commit": commit()}
-    with open(results, "a") as f:
-        f.write(json.dumps(row) + "\n")
+    append_jsonl(results, row)
     return row
 
 

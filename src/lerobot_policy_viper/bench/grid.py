@@ -35,7 +35,7 @@ class Track:
 
 TRACKS = {
     "state": Track("state", None, budget_min=20, marks_min=(10, 20), save_min=2.5, eval_min=3),
-    "camera": Track("camera", (96, 128), budget_min=60, marks_min=(30, 60), save_min=5, eval_min=6),
+    "camera": Track("camera", (96, 128), budget_min=60, marks_min=(30, 60), save_min=2.5, eval_min=6),
 }
 
 

@@ -74,6 +74,10 @@ def test_grids_cover_the_issue_and_share_cells_once():
     assert {(c.task, c.policy) for c in replanning} == {(t, p) for t in grid_mod.TASKS for p in ("viper-mu5", "viper-chunked")}
     assert all(c.train_key == Cell(c.task, "viper", "state").key for c in replanning)
     assert POLICIES["viper-mu5"].eval_modes == {"mu5": ("--policy.n_action_steps=5",)}
+    pooled = grid("camera-ablations")  # issue 13's token pooling, ablated for success
+    assert {(c.task, c.policy) for c in pooled} == {(t, "viper-pool2") for t in ("TransferCube-v0", "Insertion-v0")}
+    assert set(pooled) <= set(everything) and all(c.marks == (30, 60) for c in pooled)
+    assert pooled[0].train_flags()[:2] == [*POLICIES["viper"].flags["camera"], "--policy.image_token_pool=2"]
     with pytest.raises(ValueError, match="Unknown grid 'nope'"):
         grid("nope")
 
@@ -103,7 +107,8 @@ def test_report_from_the_results_file_alone(tmp_path):
             _row("TransferCube-v0", "act", 84, mode="ensemble"), _row("TransferCube-v0", "dp", 10, stages=False),
             _row("TransferCube-v0", "viper-actions-only", 70), _row("TransferCube-v0", "viper-mu5", 40, mode="mu5"),
             _row("TransferCube-v0", "viper", 40, lr=3e-4), _row("TransferCube-v0", "viper", 60, lr=1e-4),
-            _row("TransferCube-v0", "act-no-vae", 2, mode="chunk"), _row("TransferCube-v0", "act-no-vae", 70, mode="ensemble")]
+            _row("TransferCube-v0", "act-no-vae", 2, mode="chunk"), _row("TransferCube-v0", "act-no-vae", 70, mode="ensemble"),
+            _row("TransferCube-v0", "viper", 42, track="camera"), _row("TransferCube-v0", "viper-pool2", 10, track="camera")]
     rows[0]["lr_from_search"] = 3e-4
     results = tmp_path / "results.jsonl"
     results.write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -140,6 +145,11 @@ def test_report_from_the_results_file_alone(tmp_path):
     replanning = report.split("## Re-planning interval, state track")[1].split("\n## ")[0]
     assert "| viper-mu5 (mu5) | 40% [28, 54]" in replanning and "| viper (default) | 88%" in replanning
     assert "Viper 88% vs viper-mu5 (mu5) 40%: Viper better" in replanning and "act (" not in replanning
+    # A camera-track variant is measured against the camera-track Viper, in its own section.
+    pooling = report.split("## Camera-track variants")[1].split("\n## ")[0]
+    assert "| viper (default) | 42% [29, 56]" in pooling and "| viper-pool2 (default) | 10% [4, 21]" in pooling
+    assert "Viper 42% vs viper-pool2 (default) 10%: Viper better." in pooling and "88%" not in pooling
+    assert "viper-pool2" not in report.split("## Table I layout, camera track")[1].split("\n## ")[0]
     # How far the episodes got: the share reaching each reward stage, named by the task.
     assert "| policy (mode) | 1: right gripper on the cube | 2: cube lifted by the right arm |" in report
     assert "| viper (default) | 96% | 92% | 90% | 88% |" in report and "| act (ensemble) | 92% | 88% | 86% | 84% |" in report
@@ -149,7 +159,7 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert "--config_path=configs/viper_cpu_state.json" in report and str(grid_mod.CONFIGS) not in report
     assert "`; evaluated default: as trained. Learning rate from the search: 0.0003." in report
     assert "evaluated chunk: as trained; mu1: --policy.n_action_steps=1; ensemble:" in report
-    assert "| 10: TransferCube-v0/state/viper/seed0, " in report and "| not recorded | not recorded | test |" in report
+    assert f"| {len(rows)}: TransferCube-v0/state/viper/seed0, " in report and "| not recorded | not recorded | test |" in report
     png = (tmp_path / "out" / "curve_TransferCube-v0_state.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -125,6 +125,11 @@ POLICIES: dict[str, PolicySpec] = {
                                 s_per_step={"state": 0.9}, trains_as="viper"),
     "viper-mu5": PolicySpec("viper-mu5", _VIPER, eval_modes={"mu5": ("--policy.n_action_steps=5",)},
                             s_per_step={"state": 0.9}, trains_as="viper"),
+    # Issue 13's token-count option ablated for success: each camera's layer4 map average-pooled 2x2
+    # (3x4 -> 2x2 image tokens per frame at 96x128; 15x20 -> 8x10 at 480x640). 12% off a camera
+    # step in `benchmarks/profile_policy.py`, so calibrated 10% below Viper's 3.3 s.
+    "viper-pool2": PolicySpec("viper-pool2", {"camera": (*_VIPER["camera"], "--policy.image_token_pool=2")},
+                              s_per_step={"camera": 3.0}),
 }
 
 
@@ -196,12 +201,15 @@ ATTRIBUTION = ("viper-actions-only", "viper-one-extero-frame", "viper-proprio-1"
 # The re-planning interval: Viper's trained model executed mu = 5 (the paper's Fig. 6) and mu = 50 (a whole
 # chunk, as ACT by default) actions per plan instead of mu = 1, on every task.
 REPLANNING = ("viper-mu5", "viper-chunked")
+# Camera-track variants of Viper against Viper on the same camera data, budget and seeds.
+CAMERA_ABLATIONS = ("viper-pool2",)
 LR_VALUES = (3e-5, 1e-4, 3e-4)
 LR_SEARCH_MIN = 10  # short runs
 
 
 def grid(name: str, seeds: int = 1) -> list[Cell]:
-    """The named grid: "lr-search", "state", "camera", "ablations", "attribution", "replanning", or "all"."""
+    """The named grid: "lr-search", "state", "camera", "ablations", "attribution", "replanning",
+    "camera-ablations", or "all"."""
     tasks = list(TASKS)
     grids = {
         "lr-search": [Cell("TransferCube-v0", p, "state", 0, lr, LR_SEARCH_MIN) for p in BASELINES for lr in LR_VALUES],
@@ -212,9 +220,12 @@ def grid(name: str, seeds: int = 1) -> list[Cell]:
                       for s in range(seeds)],
         "attribution": [Cell("TransferCube-v0", p, "state", s) for p in ATTRIBUTION for s in range(seeds)],
         "replanning": [Cell(t, p, "state", s) for t in tasks for p in REPLANNING for s in range(seeds)],
+        "camera-ablations": [Cell(t, p, "camera", s) for t in ("TransferCube-v0", "Insertion-v0")
+                             for p in CAMERA_ABLATIONS for s in range(seeds)],
     }
     if name == "all":
-        cells = [c for g in ("lr-search", "state", "ablations", "attribution", "replanning", "camera") for c in grids[g]]
+        cells = [c for g in ("lr-search", "state", "ablations", "attribution", "replanning", "camera",
+                             "camera-ablations") for c in grids[g]]
         return list(dict.fromkeys(cells))  # a cell shared by two studies runs once
     if name not in grids:
         raise ValueError(f"Unknown grid {name!r}; valid: {sorted(grids) + ['all']}.")

@@ -12,7 +12,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from ..tasks.tasks import TASKS, get_task
-from .grid import ABLATIONS, ATTRIBUTION, BASELINES, COMMON, CONFIGS, POLICIES, REPLANNING
+from .grid import ABLATIONS, ATTRIBUTION, BASELINES, CAMERA_ABLATIONS, COMMON, CONFIGS, POLICIES, REPLANNING
 from .runner import read_jsonl
 from .stats import overlap
 
@@ -251,13 +251,14 @@ def write_report(results: Path, dest: Path) -> Path:
             reached = stages(rows, track)
             if reached:
                 parts += [f"### How far the episodes got, {track} track", "", *reached]
-    for title, references, variants in (("Table II layout (ablations), state track", ("viper",), ABLATIONS),
-                                        ("Attribution (each ingredient switched alone), state track", ("viper", "act"),
-                                         ATTRIBUTION)):
-        if any(r["policy"] in variants for r in rows):
+    for title, track, references, variants in (
+            ("Table II layout (ablations), state track", "state", ("viper",), ABLATIONS),
+            ("Attribution (each ingredient switched alone), state track", "state", ("viper", "act"), ATTRIBUTION),
+            ("Camera-track variants of Viper (image-token pooling)", "camera", ("viper",), CAMERA_ABLATIONS)):
+        if any(r["policy"] in variants and r["track"] == track for r in rows):
             policies = (*references, *variants)
-            parts += [f"## {title}", "", table(rows, "state", policies, timing), "",
-                      *comparisons(rows, "state", variants), "", *stages(rows, "state", policies)]
+            parts += [f"## {title}", "", table(rows, track, policies, timing), "",
+                      *comparisons(rows, track, variants), "", *stages(rows, track, policies)]
     if any(r["policy"] in REPLANNING for r in rows):
         policies = ("viper", *REPLANNING)
         parts += ["## Re-planning interval, state track", "", "One trained Viper model per task, executing mu = 1 "

@@ -33,7 +33,8 @@ def data_dir(out: Path, task: str, track) -> Path:
 
 
 # The recorder gives the same dataset whatever the number of workers (tested), so use the cores:
-# with one worker a 96x128 Transfer Cube recording took ~15 s per episode here.
+# with one worker a 96x128 Transfer Cube recording took ~15 s per episode here, with two a 96x128
+# Insertion one 6.5 s (50 demos in 6.3 min, probe 0.375 s, nothing else running; 2026-12-16).
 RECORD_WORKERS = min(2, os.cpu_count() or 1)
 
 

@@ -203,6 +203,8 @@ ATTRIBUTION = ("viper-actions-only", "viper-one-extero-frame", "viper-proprio-1"
 REPLANNING = ("viper-mu5", "viper-chunked")
 # Camera-track variants of Viper against Viper on the same camera data, budget and seeds.
 CAMERA_ABLATIONS = ("viper-pool2",)
+# The tasks of the camera track and of the ablations (the "Transfer Cube first, then Insertion").
+TWO_TASKS = ("TransferCube-v0", "Insertion-v0")
 LR_VALUES = (3e-5, 1e-4, 3e-4)
 LR_SEARCH_MIN = 10  # short runs
 
@@ -214,14 +216,12 @@ def grid(name: str, seeds: int = 1) -> list[Cell]:
     grids = {
         "lr-search": [Cell("TransferCube-v0", p, "state", 0, lr, LR_SEARCH_MIN) for p in BASELINES for lr in LR_VALUES],
         "state": [Cell(t, p, "state", s) for t in tasks for p in BASELINES for s in range(seeds)],
-        "camera": [Cell(t, p, "camera", s) for t in ("TransferCube-v0", "Insertion-v0") for p in BASELINES
-                   for s in range(seeds)],
-        "ablations": [Cell(t, p, "state", s) for t in ("TransferCube-v0", "Insertion-v0") for p in ABLATIONS
-                      for s in range(seeds)],
+        "camera": [Cell(t, p, "camera", s) for t in TWO_TASKS for p in BASELINES for s in range(seeds)],
+        "ablations": [Cell(t, p, "state", s) for t in TWO_TASKS for p in ABLATIONS for s in range(seeds)],
         "attribution": [Cell("TransferCube-v0", p, "state", s) for p in ATTRIBUTION for s in range(seeds)],
         "replanning": [Cell(t, p, "state", s) for t in tasks for p in REPLANNING for s in range(seeds)],
-        "camera-ablations": [Cell(t, p, "camera", s) for t in ("TransferCube-v0", "Insertion-v0")
-                             for p in CAMERA_ABLATIONS for s in range(seeds)],
+        "camera-ablations": [Cell(t, p, "camera", s) for t in TWO_TASKS for p in CAMERA_ABLATIONS
+                             for s in range(seeds)],
     }
     if name == "all":
         cells = [c for g in ("lr-search", "state", "ablations", "attribution", "replanning", "camera",

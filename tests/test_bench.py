@@ -12,7 +12,7 @@ from lerobot_policy_viper.bench.cli import main, timing
 from lerobot_policy_viper.bench.grid import POLICIES, Cell, PolicySpec, Track, grid
 from lerobot_policy_viper.bench.report import write_report
 from lerobot_policy_viper.bench.runner import (Training, best_lrs, checkpoint_curve, evaluate, finished_cells,
-                                               read_jsonl, run_cell, stage_counts)
+                                               measured_eval_min, read_jsonl, run_cell, stage_counts)
 from lerobot_policy_viper.bench.stats import overlap, wilson
 
 
@@ -87,6 +87,24 @@ def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path, capsys):
     out = capsys.readouterr().out
     assert f"{len(grid('all'))} cells, 0 done; estimated" in out and "TransferCube-v0/camera/act/seed0" in out
     assert not (tmp_path / "results.jsonl").exists()
+
+
+def test_the_plan_times_each_evaluation_as_the_finished_cells_measured_it(tmp_path, capsys):
+    """A camera evaluation took 14-22 min here, not the track's first guess: the plan takes each
+    (policy, track, mode)'s mean from the results file, the track's estimate where none ran."""
+    results = tmp_path / "results.jsonl"
+    row = _row("TransferCube-v0", "viper", 50.0, track="camera")
+    for e, minutes in zip(row["evals"], (18, 22), strict=True):
+        e["eval_wall_s"] = minutes * 60
+    results.write_text(json.dumps(row) + "\n")
+    assert measured_eval_min(results) == {("viper", "camera", "default"): 20.0}
+    insertion = Cell("Insertion-v0", "viper", "camera")
+    assert insertion.estimated_min(measured_eval_min(results)) == 60 + 2 * 20
+    dp = Cell("Insertion-v0", "dp", "camera")  # no DP evaluation measured: the track's estimate
+    assert dp.estimated_min(measured_eval_min(results)) == 60 + 2 * grid_mod.TRACKS["camera"].eval_min
+    assert main(["run", "--grid", "camera", "--only", "Insertion-v0/camera/viper/", "--dry-run", "--out",
+                 str(tmp_path), "--results", str(results)]) == 0
+    assert "Insertion-v0/camera/viper/seed0" in (out := capsys.readouterr().out) and ": ~100 min" in out
 
 
 def _row(task, policy, pct, track="state", lr=None, mode="default", seed=0, stages=True):

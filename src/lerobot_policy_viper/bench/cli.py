@@ -17,19 +17,22 @@ from pathlib import Path
 
 from .grid import POLICIES, grid
 from .runner import (Training, append_jsonl, best_lrs, checkpoint_curve, commit, data_dir, finished_cells, machine,
-                     read_jsonl, run_cell)
+                     measured_eval_min, read_jsonl, run_cell)
 
 
-def plan(cells, done: set[str]) -> str:
+def plan(cells, done: set[str], eval_min: dict[tuple[str, str, str], float] | None = None) -> str:
+    """The cells, each done or with its estimated minutes (evaluations as long as `eval_min`, the
+    finished cells' measured means, says where it has them)."""
     lines, total = [], 0.0
     for cell in cells:
-        state = "done" if cell.key in done else f"~{cell.estimated_min():.0f} min"
+        state = "done" if cell.key in done else f"~{cell.estimated_min(eval_min):.0f} min"
         if cell.key not in done:
-            total += cell.estimated_min()
+            total += cell.estimated_min(eval_min)
         modes = ",".join(cell.eval_modes)
         lines.append(f"  {cell.key:<60} budget {cell.budget:g} min, marks {cell.marks}, modes {modes}: {state}")
     lines.append(f"{len(cells)} cells, {len(done & {c.key for c in cells})} done; estimated {total / 60:.1f} h left "
-                 "(training budgets + evaluations; recording adds ~1 min per state and ~5 min per camera dataset)")
+                 "(training budgets + evaluations, each as long as the finished cells' evaluations of that policy, "
+                 "track and mode took; recording adds ~1 min per state and ~5 min per camera dataset)")
     return "\n".join(lines)
 
 
@@ -108,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             cells = [c for c in grid(args.grid, args.seeds) if args.only is None or args.only in c.key]
             done = finished_cells(results)
-            print(plan(cells, done))
+            print(plan(cells, done, measured_eval_min(results)))
             if args.dry_run:
                 return 0
             args.out.mkdir(parents=True, exist_ok=True)

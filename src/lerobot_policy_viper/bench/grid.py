@@ -26,7 +26,7 @@ class Track:
     budget_min: float
     marks_min: tuple[float, ...]  # checkpoints evaluated, minutes of training wall-clock
     save_min: float  # checkpoint spacing (the mark's checkpoint is the nearest one)
-    eval_min: float  # estimated minutes per lerobot-eval of 50 episodes (for the plan)
+    eval_min: float  # minutes per lerobot-eval of 50 episodes, for the plan where no cell has measured it
 
     @property
     def obs_type(self) -> str:
@@ -35,7 +35,8 @@ class Track:
 
 TRACKS = {
     "state": Track("state", None, budget_min=20, marks_min=(10, 20), save_min=2.5, eval_min=3),
-    "camera": Track("camera", (96, 128), budget_min=60, marks_min=(30, 60), save_min=2.5, eval_min=6),
+    # Camera evaluations of 50 episodes took 14 min (DP) and 22 min (Viper) on 2026-12-16 (probe 0.36 s).
+    "camera": Track("camera", (96, 128), budget_min=60, marks_min=(30, 60), save_min=2.5, eval_min=15),
 }
 
 
@@ -185,10 +186,13 @@ class Cell:
         modes = self.spec.eval_modes
         return dict([next(iter(modes.items()))]) if self.lr is not None else modes
 
-    def estimated_min(self) -> float:
-        """Training budget (0 for an inference-only variant) plus its evaluations."""
-        evals = len(self.marks) * len(self.eval_modes) * self.track_spec.eval_min
-        return (0.0 if self.spec.trains_as else self.budget) + evals
+    def estimated_min(self, eval_min: dict[tuple[str, str, str], float] | None = None) -> float:
+        """Training budget (0 for an inference-only variant) plus its evaluations, each as long as
+        `eval_min[(policy, track, mode)]` (what the finished cells measured, `measured_eval_min`)
+        or, where no cell has measured one, the track's estimate."""
+        measured = eval_min or {}
+        per_mark = sum(measured.get((self.policy, self.track, mode), self.track_spec.eval_min) for mode in self.eval_modes)
+        return (0.0 if self.spec.trains_as else self.budget) + len(self.marks) * per_mark
 
 
 BASELINES = ("viper", "act", "dp")

@@ -214,6 +214,16 @@ def finished_cells(results: Path) -> set[str]:
     return {row["cell"] for row in read_jsonl(results)}
 
 
+def measured_eval_min(results: Path) -> dict[tuple[str, str, str], float]:
+    """Mean minutes per evaluation of each (policy, track, mode) over the finished cells."""
+    minutes: dict[tuple[str, str, str], list[float]] = {}
+    for row in read_jsonl(results):
+        for e in row["evals"]:
+            if "eval_wall_s" in e:
+                minutes.setdefault((row["policy"], row["track"], e["mode"]), []).append(e["eval_wall_s"] / 60)
+    return {key: sum(m) / len(m) for key, m in minutes.items()}
+
+
 def best_lrs(results: Path) -> dict[str, float]:
     """Per policy, the lr-search value with the highest success at its budget (ties: the higher
     mean max reward); every policy gets the same search, on the same task and budget."""

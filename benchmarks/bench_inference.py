@@ -17,6 +17,10 @@ first (warm-up) is reported. All Viper variants hold the same weights. Variants:
                   the warm-up round; the compile time is reported apart)
     token_pool2   shipped with `image_token_pool=2` (2x2 layer4 cells per image token; the same
                   weights: pooling has no parameters), the documented deviation
+    fuse_bn       shipped, the backbone's eval-mode batch norms folded into its convolutions
+                  (`torch.fx.experimental.optimization.fuse`; same outputs up to rounding)
+    fx_inference  shipped, the backbone through `optimization.optimize_for_inference` (the folding,
+                  and oneDNN's blocked layout with prepacked weights where its heuristic wants it)
     act           LeRobot's ACT with `n_action_steps=1` (one query per step)
 
 Usage:
@@ -41,11 +45,13 @@ from lerobot_policy_viper import modeling_viper
 sys.path.insert(0, str(Path(__file__).parent))
 from profile_policy import PRESETS, make, observation  # noqa: E402
 
-VARIANTS = ("shipped", "nchw", "mha_fastpath", "eval_walk", "before", "compile", "token_pool2", "act")
+VARIANTS = ("shipped", "nchw", "mha_fastpath", "eval_walk", "before", "compile", "token_pool2", "fuse_bn",
+            "fx_inference", "act")
 SDPA_ATTENTION = modeling_viper.sdpa_attention
 # the inference changes each Viper variant undoes
 UNDONE = {"shipped": set(), "nchw": {"nchw"}, "mha_fastpath": {"mha_fastpath"}, "eval_walk": {"eval_walk"},
-          "before": {"nchw", "mha_fastpath", "eval_walk"}, "compile": set(), "token_pool2": set()}
+          "before": {"nchw", "mha_fastpath", "eval_walk"}, "compile": set(), "token_pool2": set(), "fuse_bn": set(),
+          "fx_inference": set()}
 
 
 def build(preset: str, variant: str):
@@ -62,6 +68,24 @@ def build(preset: str, variant: str):
     if "eval_walk" in undone:
         policy._inference_mode = policy.eval  # what observe / plan / select_action called before
     return policy.eval(), undone
+
+
+def fx_backbone(policy, variant: str) -> float:
+    """Replace the (eval-mode, weights loaded) backbone's body by its fx-optimised graph; returns
+    the largest absolute difference of its feature map from the original's on one random frame."""
+    from torch.fx.experimental import optimization
+
+    body = policy.model.backbone.body
+    frame = torch.rand(1, 3, *policy.config.image_features[next(iter(policy.config.image_features))].shape[-2:])
+    traced = torch.fx.symbolic_trace(body)
+    if variant == "fuse_bn":  # folded weights are new tensors: back to the shipped eval layout
+        fast = optimization.fuse(traced).to(memory_format=policy._backbone_layout)
+    else:
+        fast = optimization.optimize_for_inference(traced)
+    with torch.no_grad():
+        diff = (fast(frame)["feature_map"] - body(frame)["feature_map"]).abs().max().item()
+    policy.model.backbone.body = fast
+    return diff
 
 
 def observations(preset: str, n: int) -> list[dict]:
@@ -88,6 +112,7 @@ def bench_preset(preset: str, variants, rounds: int, steps: int) -> dict:
     viper = [v for v in variants if v != "act"]
     for v in viper[1:]:  # every Viper variant holds the same weights
         policies[v][0].load_state_dict(policies[viper[0]][0].state_dict())
+    fx_max_abs_diff = {v: fx_backbone(policies[v][0], v) for v in ("fuse_bn", "fx_inference") if v in policies}
     obs = observations(preset, steps)
     compile_s = None
     if "compile" in policies:
@@ -104,7 +129,7 @@ def bench_preset(preset: str, variants, rounds: int, steps: int) -> dict:
                 times[v] += t
     ms = {v: round(1000 * statistics.median(t), 2) for v, t in times.items()}
     row = {"preset": preset, "image": PRESETS[preset][0], "rounds": rounds, "steps_per_block": steps, "ms_per_action": ms,
-           "compile_s": compile_s}
+           "compile_s": compile_s, "fx_max_abs_diff": fx_max_abs_diff}
     if "act" in ms:
         row["x_act"] = {v: round(m / ms["act"], 2) for v, m in ms.items() if v != "act"}
     if "before" in ms:

@@ -266,7 +266,8 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
     assert (tmp_path / "runs" / cell.key / "command.txt").read_text() == commands
     again = evaluate(tmp_path, cell, training, tmp_path / "data" / "TransferCube-v0_state", log=None, episodes=2)
     assert [e["success_pct"] for e in again] == [e["success_pct"] for e in row["evals"]]
-    assert all(e["eval_wall_s"] == 0 for e in again)
+    assert [e["eval_wall_s"] for e in again] == [e["eval_wall_s"] for e in row["evals"]]  # what it took then
+    assert all(e["eval_wall_s"] > 0 for e in again)
     # Every saved checkpoint in the first mode; the marks' evaluations on disk are reused, and a
     # second call (resuming) evaluates nothing.
     curves = tmp_path / "checkpoints.jsonl"
@@ -276,7 +277,7 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
     for p in lines:
         assert p["cell"] == cell.key and p["episodes"] == 2 and p["note"] == "test" and "CPU cores" in p["machine"]
         if p["step"] in marks:
-            assert p["eval_wall_s"] == 0 and p["success_pct"] == marks[p["step"]]["success_pct"]
+            assert p["eval_wall_s"] == marks[p["step"]]["eval_wall_s"] and p["success_pct"] == marks[p["step"]]["success_pct"]
     assert checkpoint_curve(tmp_path, cell, curves, "test", episodes=2, batch_size=2) == []
     assert len(curves.read_text().splitlines()) == len(lines)
     # ms per action of the final checkpoint, every mode, in this process, written beside the results.

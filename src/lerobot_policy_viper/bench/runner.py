@@ -143,17 +143,18 @@ def evaluate(out: Path, cell: Cell, training: Training, data: Path, log, episode
 def evaluate_checkpoint(out: Path, cell: Cell, training: Training, step: int, mode: str, data: Path, log,
                         episodes: int = EVAL_EPISODES, batch_size: int = 10) -> dict:
     """lerobot-eval of one checkpoint in one inference mode, on the held-out seeds (reused from
-    disk if that evaluation has run before)."""
+    disk if that evaluation has run before, with the wall-clock seconds it took then)."""
     dest = out / "runs" / cell.key / "eval" / f"{step:06d}_{mode}"
-    info_file = dest / "eval_info.json"
-    start = time.perf_counter()
+    info_file, wall_file = dest / "eval_info.json", dest / "eval_wall_s.json"
     if not info_file.is_file():
         shutil.rmtree(dest, ignore_errors=True)
+        start = time.perf_counter()
         _run([BIN / "lerobot-eval", f"--policy.path={training.checkpoint(step)}", "--policy.device=cpu",
               *cell.eval_modes[mode], "--env.type=viper_aloha", f"--env.task={cell.task}",
               f"--env.obs_type={cell.track_spec.obs_type}", f"--env.recording={data}",
               f"--eval.n_episodes={episodes}", f"--eval.batch_size={batch_size}",
               "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={dest}"], log)
+        wall_file.write_text(json.dumps(round(time.perf_counter() - start)))
     info = json.loads(info_file.read_text())
     agg = info["overall"]
     n = agg["n_episodes"]
@@ -161,7 +162,7 @@ def evaluate_checkpoint(out: Path, cell: Cell, training: Training, step: int, mo
     return {"step": step, "train_min": round(training.times[str(step)] / 60, 2), "successes": k, "episodes": n,
             "success_pct": round(100 * k / n, 1), "wilson95_pct": wilson(k, n),
             "avg_max_reward": agg.get("avg_max_reward"), "stage_counts": stage_counts(info),
-            "eval_wall_s": round(time.perf_counter() - start)}
+            "eval_wall_s": json.loads(wall_file.read_text()) if wall_file.is_file() else None}
 
 
 def checkpoint_curve(out: Path, cell: Cell, curves: Path, note: str, episodes: int = EVAL_EPISODES,
@@ -219,7 +220,7 @@ def measured_eval_min(results: Path) -> dict[tuple[str, str, str], float]:
     minutes: dict[tuple[str, str, str], list[float]] = {}
     for row in read_jsonl(results):
         for e in row["evals"]:
-            if "eval_wall_s" in e:
+            if e.get("eval_wall_s"):  # None: not recorded (an evaluation reused from before it was)
                 minutes.setdefault((row["policy"], row["track"], e["mode"]), []).append(e["eval_wall_s"] / 60)
     return {key: sum(m) / len(m) for key, m in minutes.items()}
 

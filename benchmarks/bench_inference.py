@@ -76,7 +76,7 @@ def fx_backbone(policy, variant: str) -> float:
     from torch.fx.experimental import optimization
 
     body = policy.model.backbone.body
-    frame = torch.rand(1, 3, *policy.config.image_features[next(iter(policy.config.image_features))].shape[-2:])
+    frame = torch.rand(1, 3, *next(iter(policy.config.image_features.values())).shape[-2:])
     traced = torch.fx.symbolic_trace(body)
     if variant == "fuse_bn":  # folded weights are new tensors: back to the shipped eval layout
         fast = optimization.fuse(traced).to(memory_format=policy._backbone_layout)

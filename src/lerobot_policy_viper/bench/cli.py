@@ -25,9 +25,9 @@ def plan(cells, done: set[str], eval_min: dict[tuple[str, str, str], float] | No
     finished cells' measured means, says where it has them)."""
     lines, total = [], 0.0
     for cell in cells:
-        state = "done" if cell.key in done else f"~{cell.estimated_min(eval_min):.0f} min"
-        if cell.key not in done:
-            total += cell.estimated_min(eval_min)
+        minutes = 0.0 if cell.key in done else cell.estimated_min(eval_min)
+        state = "done" if cell.key in done else f"~{minutes:.0f} min"
+        total += minutes
         modes = ",".join(cell.eval_modes)
         lines.append(f"  {cell.key:<60} budget {cell.budget:g} min, marks {cell.marks}, modes {modes}: {state}")
     lines.append(f"{len(cells)} cells, {len(done & {c.key for c in cells})} done; estimated {total / 60:.1f} h left "

@@ -8,6 +8,7 @@ import pytest
 from helpers import SMALL
 
 from lerobot_policy_viper.bench import grid as grid_mod
+from lerobot_policy_viper.bench import probe as probe_mod
 from lerobot_policy_viper.bench.cli import main, timing
 from lerobot_policy_viper.bench.grid import POLICIES, Cell, PolicySpec, Track, grid
 from lerobot_policy_viper.bench.report import write_report
@@ -264,6 +265,9 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
     assert training.done() and training.times  # how many checkpoints fit the budget depends on the machine's load
     training.run(tmp_path / "data" / "TransferCube-v0_state", log=None)
     assert (tmp_path / "runs" / cell.key / "command.txt").read_text() == commands
+    # The speed probe is the one taken as the training started, not re-measured by a later start.
+    monkeypatch.setattr(probe_mod, "speed_probe", lambda: pytest.fail("a resumed cell measured the probe again"))
+    assert training.probe() == row["probe_s"] == json.loads((tmp_path / "runs" / cell.key / "probe_s.json").read_text())
     again = evaluate(tmp_path, cell, training, tmp_path / "data" / "TransferCube-v0_state", log=None, episodes=2)
     assert [e["success_pct"] for e in again] == [e["success_pct"] for e in row["evals"]]
     assert [e["eval_wall_s"] for e in again] == [e["eval_wall_s"] for e in row["evals"]]  # what it took then

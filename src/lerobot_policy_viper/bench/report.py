@@ -178,14 +178,15 @@ def checkpoint_section(points: list[dict], dest: Path) -> list[str]:
 
 
 def speed_section(rows: list[dict], probes: list[dict]) -> list[str]:
-    """The machine's speed as each cell started (its `probe_s`) beside the cell's s/step, and the
+    """The machine's speed as each cell's training started (its `probe_s`) beside the cell's s/step, and the
     `viper-bench probe` lines: how much of a difference in steps is the day's, not the policy's."""
     cells = [r for r in rows if r.get("probe_s") is not None]
     if not cells and not probes:
         return []
     lines = ["## Machine speed", "", "Seconds per step of a fixed workload (a ResNet-18 training step on 8 frames of "
-             "96x128, `src/lerobot_policy_viper/bench/probe.py`), timed as each cell started and by `viper-bench "
-             "probe`. A wall-clock budget buys fewer steps on a slower day: a cell's s/step over its probe is what "
+             "96x128, `src/lerobot_policy_viper/bench/probe.py`), timed as each cell's training started (kept beside "
+             "the run, so a cell resumed in a later start keeps it; cells that finished before that was so, from "
+             "TransferCube-v0/camera/act/seed0 back, took it at their last start) and by `viper-bench probe`. A wall-clock budget buys fewer steps on a slower day: a cell's s/step over its probe is what "
              "compares across days.", ""]
     if cells:
         lines += ["| cell | probe s | train s/step | s/step over probe |", "|---|---|---|---|"]

@@ -75,6 +75,25 @@ class Training:
         times = self.times
         return bool(times) and (max(map(int, times)) >= self.total_steps or max(times.values()) >= self.cell.budget * 60)
 
+    def probe(self) -> float:
+        """The day's speed (`speed_probe`) as this training first started: measured and kept
+        beside the run when no checkpoint exists yet, read back when the training resumes in a
+        later start, so a cell that spans sessions records the speed its training ran at, not
+        that of the start that evaluated it. Runs from before the file existed are measured now."""
+        from .probe import speed_probe  # imports torch, which a dry run does not need
+
+        kept = self.dir / "probe_s.json"
+        if self._last_config().is_file() and kept.is_file():
+            return json.loads(kept.read_text())
+        probe_s = speed_probe()
+        if not self._last_config().is_file():
+            self.dir.mkdir(parents=True, exist_ok=True)
+            kept.write_text(json.dumps(probe_s))
+        return probe_s
+
+    def _last_config(self) -> Path:
+        return self.dir / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+
     def checkpoint(self, step: int) -> Path:
         return self.dir / "train" / "checkpoints" / f"{step:06d}" / "pretrained_model"
 
@@ -82,7 +101,7 @@ class Training:
         if self.done():
             return
         self.dir.mkdir(parents=True, exist_ok=True)
-        last = self.dir / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+        last = self._last_config()
         times = self.times
         if last.is_file():
             cmd = [BIN / "lerobot-train", f"--config_path={last}", "--resume=true"]
@@ -243,13 +262,11 @@ def run_cell(out: Path, cell: Cell, results: Path, note: str, lr: float | None =
              episodes: int = EVAL_EPISODES, eval_batch: int = 10) -> dict:
     """Record, train (at `lr`, the lr search's choice, if given), evaluate one cell and append it
     to `results`; returns its line."""
-    from .probe import speed_probe  # imports torch, which a dry run does not need
-
-    probe_s = speed_probe()  # before anything of the cell runs: the day's speed, beside its s/step
     (out / "logs").mkdir(parents=True, exist_ok=True)
     with open(out / "logs" / (cell.key.replace("/", "__") + ".log"), "ab") as log:
         data = record(out, cell, log, demos)
         training = Training(out, cell)
+        probe_s = training.probe()  # the day's speed as the training started, beside its s/step
         training.run(data, log, lr)
         evals = evaluate(out, cell, training, data, log, episodes, eval_batch)
     times = training.times

@@ -146,6 +146,15 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert line["| act (chunk)"].endswith("| 0.3 | 3.90M | 0.60 | 53.30 |")
     assert line["| act (ensemble)"].endswith("| - | - | 0.60 | 53.30 |")  # not measured
     assert "mean over 200 closed-loop steps" in report and "commit abc1234; nothing else running." in report
+    # A track timed on its own (`viper-bench timing --track camera`) fills that track's table.
+    (tmp_path / "timing_camera.json").write_text(json.dumps({
+        "machine": "x86_64, 2 CPU cores, no GPU", "commit": "def5678", "note": "quiet", "steps": 100, "track": "camera",
+        "ms_per_action": {"viper/default/camera": {"ms_per_action_mean": 25.1, "params": 12_000_000}}}))
+    report = write_report(results, tmp_path / "out").read_text()
+    assert "| viper (default) | 42% [29, 56] | 25.1 | 12.00M | 0.60 | 53.30 |" in report
+    assert "| viper (default) | 88% [76, 94] | 7.8 | 3.30M | 0.60 | 53.30 |" in report  # the state track's file
+    assert ("ms/action (camera track): `viper-bench timing`, every policy and mode of the track in one process, "
+            "mean over 100") in report and "commit def5678; quiet." in report
     assert "Viper 88% vs act (chunk) 20%: Viper better" in report
     assert "Viper 88% vs act (ensemble) 84%: no measurable difference" in report
     assert "Table II layout" in report and "viper-actions-only (default) | 70%" in report
@@ -191,6 +200,10 @@ def test_timing_refuses_results_whose_models_are_not_on_disk(tmp_path, capsys):
     assert main(["timing", "--out", str(tmp_path), "--results", str(results)]) == 2
     assert "a fresh clone keeps the results, not the models" in capsys.readouterr().err
     assert not (tmp_path / "timing.json").exists()  # the last run's ratios stay
+    with pytest.raises(ValueError, match="unknown track 'cam'; known: state, camera"):
+        timing(tmp_path, results, "test", track="cam")
+    with pytest.raises(ValueError, match="no finished cell of track 'camera' in "):
+        timing(tmp_path, results, "test", track="camera")
 
 
 def test_report_shows_every_checkpoint_of_a_cell_and_its_spread(tmp_path):
@@ -285,8 +298,9 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
     assert checkpoint_curve(tmp_path, cell, curves, "test", episodes=2, batch_size=2) == []
     assert len(curves.read_text().splitlines()) == len(lines)
     # ms per action of the final checkpoint, every mode, in this process, written beside the results.
-    measured = json.loads(timing(tmp_path, results, "test", steps=8).read_text())
+    measured = json.loads(timing(tmp_path, results, "test", steps=8, track="tiny").read_text())
     assert measured["note"] == "test" and measured["steps"] == 8 and "CPU cores" in measured["machine"]
+    assert measured["track"] == "tiny" and (tmp_path / "timing_tiny.json").is_file()
     assert set(measured["ms_per_action"]) == {"tiny/mu1/tiny", "tiny/mu4/tiny"}
     for t in measured["ms_per_action"].values():
         assert t["ms_per_action_mean"] > 0 and t["ms_per_action_p95"] > 0 and t["params"] > 0 and t["task"] == cell.task

@@ -3,6 +3,7 @@
     viper-bench run --grid state --out outputs/bench --dry-run      # the plan and its estimated time
     viper-bench run --grid state --out outputs/bench                # run (resumes where it stopped)
     viper-bench timing --out outputs/bench --note "..."             # ms per action, one process
+    viper-bench timing --track camera --note "..."                  # the same, one track's cells
     viper-bench checkpoints --grid ablations --only Insertion       # every checkpoint of finished cells
     viper-bench probe --note "..."                                  # how fast the machine is today
     viper-bench report --out outputs/bench --dest benchmarks/results/bench
@@ -36,13 +37,19 @@ def plan(cells, done: set[str], eval_min: dict[tuple[str, str, str], float] | No
     return "\n".join(lines)
 
 
-def timing(out: Path, results: Path, note: str, steps: int = 200) -> Path:
+def timing(out: Path, results: Path, note: str, steps: int = 200, track: str | None = None) -> Path:
     """ms per action of every (policy, mode, track)'s final checkpoint, all in this one process,
-    written beside the results file (`timing.json`) with the machine, the commit and `note`."""
-    from .grid import Cell
+    written beside the results file with the machine, the commit and `note`: `timing.json` for
+    every track, `timing_<track>.json` for one (`track`), whose figures the report takes for that
+    track's tables (the ratios that a table compares are then all from one process)."""
+    from .grid import TRACKS, Cell
     from .timing import ms_per_action
 
-    rows = [r for r in read_jsonl(results) if r["lr"] is None and r["seed"] == 0]
+    if track is not None and track not in TRACKS:
+        raise ValueError(f"unknown track {track!r}; known: {', '.join(TRACKS)}")
+    rows = [r for r in read_jsonl(results) if r["lr"] is None and r["seed"] == 0 and track in (None, r["track"])]
+    if not rows:
+        raise ValueError(f"no finished cell of track {track!r} in {results}")
     cells = [Cell(r["task"], r["policy"], r["track"], r["seed"]) for r in rows]
     checkpoints = [Training(out, cell).checkpoint(r["train_steps"]) for r, cell in zip(rows, cells, strict=True)]
     missing = [f"{r['cell']}: {c}" for r, c in zip(rows, checkpoints, strict=True) if not c.is_dir()]
@@ -60,9 +67,9 @@ def timing(out: Path, results: Path, note: str, steps: int = 200) -> Path:
             measured[key] = {**ms_per_action(ckpt, r["task"], data_dir(out, r["task"], cell.track_spec), kw, steps),
                              "task": r["task"]}
             print(key, measured[key], flush=True)
-    dest = results.parent / "timing.json"
+    dest = results.parent / ("timing.json" if track is None else f"timing_{track}.json")
     dest.write_text(json.dumps({"machine": machine(), "commit": commit(), "note": note, "steps": steps,
-                                "ms_per_action": measured}, indent=1) + "\n")
+                                "track": track, "ms_per_action": measured}, indent=1) + "\n")
     return dest
 
 
@@ -90,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     t = sub.add_parser("timing", help="ms per action of the finished cells, measured in one process")
     t.add_argument("--steps", type=int, default=200, help="closed-loop steps per policy and mode")
     t.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
+    t.add_argument("--track", default=None, help="only this track's cells (written to timing_<track>.json; "
+                   "default: every track, timing.json)")
     c = sub.add_parser("checkpoints", help="evaluate every saved checkpoint of finished cells (the noise of a "
                        "single-checkpoint figure), appended to checkpoints.jsonl beside the results")
     c.add_argument("--grid", default="state")
@@ -139,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"probe: {line['probe_s']:g} s per ResNet-18 training step (batch 8, 96x128); cells record the "
                   f"same figure as probe_s")
         elif args.command == "timing":
-            print(f"wrote {timing(args.out, results, args.note, args.steps)}")
+            print(f"wrote {timing(args.out, results, args.note, args.steps, args.track)}")
         else:
             from .report import write_report
 

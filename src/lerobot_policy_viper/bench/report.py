@@ -1,5 +1,5 @@
 """`viper-bench report`: tables and plots from the results file alone (and, where they exist, the
-`timing.json` and `checkpoints.jsonl` beside it).
+timing files `timing.json` / `timing_<track>.json` and `checkpoints.jsonl` beside it).
 
 Table I layout: one row per policy and inference mode, per task the success % at the track's
 budget with its Wilson 95% interval, then ms per action, parameters, train s/step and samples/s.
@@ -223,24 +223,34 @@ def configurations(rows: list[dict]) -> list[str]:
     return lines + [""]
 
 
-def timing_note(measured: dict) -> list[str]:
-    """Where the ms/action column comes from (`viper-bench timing`'s `timing.json`)."""
+def timing_files(results: Path) -> list[dict]:
+    """`viper-bench timing`'s files beside the results: `timing.json` (every track), then each
+    `timing_<track>.json` (one track, measured on its own; its figures win for that track)."""
+    files = [results.parent / "timing.json", *sorted(results.parent.glob("timing_*.json"))]
+    return [json.loads(f.read_text()) for f in files if f.is_file()]
+
+
+def timing_note(measured: list[dict]) -> list[str]:
+    """Where the ms/action column comes from, one line per timing file."""
     if not measured:
         return ["ms/action: not measured yet (`viper-bench timing`).", ""]
-    return [f"ms/action: `viper-bench timing`, every policy and mode in one process, mean over "
-            f"{measured['steps']} closed-loop steps of its final checkpoint (preprocessing, `select_action`, "
-            f"postprocessing; a chunking policy pays its query once per chunk); {measured['machine']}, commit "
-            f"{measured['commit'] or 'not recorded'}; {measured['note']}.", ""]
+    lines = []
+    for m in measured:
+        which = f" ({m['track']} track)" if m.get("track") else ""
+        lines.append(f"ms/action{which}: `viper-bench timing`, every policy and mode{which and ' of the track'} in one "
+                     f"process, mean over {m['steps']} closed-loop steps of its final checkpoint (preprocessing, "
+                     f"`select_action`, postprocessing; a chunking policy pays its query once per chunk); "
+                     f"{m['machine']}, commit {m['commit'] or 'not recorded'}; {m['note']}.")
+    return lines + [""]
 
 
 def write_report(results: Path, dest: Path) -> Path:
-    """report.md and the PNGs in `dest`, from `results` and the `timing.json` beside it (if any)."""
+    """report.md and the PNGs in `dest`, from `results` and the timing files beside it (if any)."""
     if not results.is_file():
         raise FileNotFoundError(f"no results file {results}: run `viper-bench run` first")
     rows = read_jsonl(results)
-    timing_file = results.parent / "timing.json"
-    measured = json.loads(timing_file.read_text()) if timing_file.is_file() else {}
-    timing = measured.get("ms_per_action", {})
+    measured = timing_files(results)
+    timing = {key: t for m in measured for key, t in m["ms_per_action"].items()}
     dest.mkdir(parents=True, exist_ok=True)
     parts = ["# viper-bench report", "", f"From `{results.name}` ({len(rows)} cells). Success at the track's budget "
              "on 50 held-out seeds (100000+), Wilson 95% interval in brackets; a difference inside "

@@ -184,10 +184,11 @@ def speed_section(rows: list[dict], probes: list[dict]) -> list[str]:
     if not cells and not probes:
         return []
     lines = ["## Machine speed", "", "Seconds per step of a fixed workload (a ResNet-18 training step on 8 frames of "
-             "96x128, `src/lerobot_policy_viper/bench/probe.py`), timed as each cell's training started (kept beside "
-             "the run, so a cell resumed in a later start keeps it; cells that finished before that was so, from "
-             "TransferCube-v0/camera/act/seed0 back, took it at their last start) and by `viper-bench probe`. A wall-clock budget buys fewer steps on a slower day: a cell's s/step over its probe is what "
-             "compares across days.", ""]
+             "96x128, `src/lerobot_policy_viper/bench/probe.py`), timed as each cell's training started (kept "
+             "beside the run, so a cell resumed in a later start keeps it; cells that finished before that was so, "
+             "from TransferCube-v0/camera/act/seed0 back, took it at their last start) and by `viper-bench probe`. "
+             "A wall-clock budget buys fewer steps on a slower day: a cell's s/step over its probe is what compares "
+             "across days.", ""]
     if cells:
         lines += ["| cell | probe s | train s/step | s/step over probe |", "|---|---|---|---|"]
         lines += [f"| {r['cell']} | {r['probe_s']:.3f} | {r['s_per_step']:.2f} | {r['s_per_step'] / r['probe_s']:.1f} |"

@@ -3,7 +3,7 @@
     viper-bench run --grid state --out outputs/bench --dry-run      # the plan and its estimated time
     viper-bench run --grid state --out outputs/bench                # run (resumes where it stopped)
     viper-bench timing --out outputs/bench --note "..."             # ms per action, one process
-    viper-bench timing --track camera --note "..."                  # the same, one track's cells
+    MUJOCO_GL=egl viper-bench timing --track camera --note "..."    # the same, one track's cells (renders)
     viper-bench checkpoints --grid ablations --only Insertion       # every checkpoint of finished cells
     viper-bench probe --note "..."                                  # how fast the machine is today
     viper-bench report --out outputs/bench --dest benchmarks/results/bench

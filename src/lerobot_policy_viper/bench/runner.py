@@ -82,11 +82,11 @@ class Training:
         that of the start that evaluated it. Runs from before the file existed are measured now."""
         from .probe import speed_probe  # imports torch, which a dry run does not need
 
-        kept = self.dir / "probe_s.json"
-        if self._last_config().is_file() and kept.is_file():
+        kept, resuming = self.dir / "probe_s.json", self._last_config().is_file()
+        if resuming and kept.is_file():
             return json.loads(kept.read_text())
         probe_s = speed_probe()
-        if not self._last_config().is_file():
+        if not resuming:
             self.dir.mkdir(parents=True, exist_ok=True)
             kept.write_text(json.dumps(probe_s))
         return probe_s

@@ -1,9 +1,15 @@
 """Parameter counts, train step time and inference ms per action: Viper vs LeRobot's ACT.
 
-Both policies see the same image size and batch in the same run (timings on a shared machine
-are noisy: compare the ratios). Usage:
+Both policies see the same image size and batch in the same run, on the same device (timings on
+a shared machine are noisy: compare the ratios). Usage:
 
-    .venv/bin/python benchmarks/bench_policy.py [--presets paper cpu] [--out benchmarks/results/policy.json]
+    .venv/bin/python benchmarks/bench_policy.py [--presets paper paper-pool2 cpu] [--device cuda]
+        [--batch 16] [--out benchmarks/results/policy.json]
+
+`paper-pool2` is the paper preset with `--policy.image_token_pool=2` (`configs/viper_paper_pool2.json`;
+ACT unchanged). On CUDA every timer waits for the card (`torch.cuda.synchronize`); the GPU row of
+issue 13 is `--device cuda --presets paper paper-pool2 --batch 16` (the preset's batch), a few
+minutes on one card.
 """
 
 import argparse
@@ -26,6 +32,7 @@ CAMERA = f"{OBS_IMAGES}.top"
 # name -> (image (h, w), batch, Viper overrides, ACT overrides)
 PRESETS = {
     "paper": ((480, 640), 2, {}, {}),  # Viper's paper settings; ACT's LeRobot defaults
+    "paper-pool2": ((480, 640), 2, {"image_token_pool": 2}, {}),  # 80 image tokens per frame, not 300
     "cpu": ((96, 128), 8,
             {"dim_model": 256, "n_heads": 8, "dim_feedforward": 1024, "n_layers": 4, "joint_embed_dim": 32},
             {"dim_model": 256, "n_heads": 8, "dim_feedforward": 1024, "n_encoder_layers": 2}),
@@ -37,15 +44,23 @@ def features(h, w):
     return inputs, {ACTION: PolicyFeature(FeatureType.ACTION, (14,))}
 
 
-def make(kind, image, overrides):
+def make(kind, image, overrides, device="cpu"):
     inputs, outputs = features(*image)
     if kind == "viper":
-        return ViperPolicy(ViperConfig(input_features=inputs, output_features=outputs, device="cpu", **overrides))
-    return ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device="cpu",
-                               pretrained_backbone_weights=None, **overrides))
+        policy = ViperPolicy(ViperConfig(input_features=inputs, output_features=outputs, device=device, **overrides))
+    else:
+        policy = ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device=device,
+                                     pretrained_backbone_weights=None, **overrides))
+    return policy.to(device)
 
 
-def train_batch(policy, batch_size, image):
+def sync(device):
+    """Wait for queued kernels, so that a timer measures the work and not its launch."""
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def train_batch(policy, batch_size, image, device="cpu"):
     cfg, g = policy.config, torch.Generator().manual_seed(0)
     if isinstance(policy, ViperPolicy):
         t_state, t_img, n_act = len(cfg.state_observation_delta_indices), len(cfg.image_observation_delta_indices), cfg.horizon
@@ -58,75 +73,83 @@ def train_batch(policy, batch_size, image):
     if t_state:
         batch[f"{OBS_STATE}_is_pad"] = torch.zeros(batch_size, t_state, dtype=torch.bool)
         batch[f"{CAMERA}_is_pad"] = torch.zeros(batch_size, t_img, dtype=torch.bool)
-    return batch
+    return {key: value.to(device) for key, value in batch.items()}
 
 
-def time_train_step(policy, batch, repeats):
+def time_train_step(policy, batch, repeats, device="cpu"):
     policy.train()
     opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-5)
     times = []
     for i in range(repeats + 1):
+        sync(device)
         start = time.perf_counter()
         loss, _ = policy.forward(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
+        sync(device)
         if i:  # first step is warm-up
             times.append(time.perf_counter() - start)
     return statistics.median(times)
 
 
 @torch.no_grad()
-def time_inference(policy, image, steps):
-    """Median ms per select_action call over `steps` env steps (one env, current frame only)."""
+def time_inference(policy, image, steps, device="cpu"):
+    """Median and mean ms per select_action call over `steps` env steps (one env, current frame
+    only, already on the device), the action back on the host as an env needs it."""
     policy.eval()
     policy.reset()
     g = torch.Generator().manual_seed(1)
     times = []
     for i in range(steps + 1):
-        obs = {OBS_STATE: torch.randn(1, 14, generator=g), CAMERA: torch.rand(1, 3, *image, generator=g)}
+        obs = {OBS_STATE: torch.randn(1, 14, generator=g).to(device),
+               CAMERA: torch.rand(1, 3, *image, generator=g).to(device)}
+        sync(device)
         start = time.perf_counter()
-        policy.select_action(obs)
+        policy.select_action(obs).cpu()
         if i:
             times.append(time.perf_counter() - start)
     return 1000 * statistics.median(times), 1000 * statistics.mean(times)
 
 
 @torch.no_grad()
-def time_inference_without_cache(policy, image, steps):
+def time_inference_without_cache(policy, image, steps, device="cpu"):
     """Median ms per action when every re-plan runs the backbone on all F history frames (the
     authors' release does this); the plugin's cache runs it on the new frame only."""
     policy.eval()
     cfg, g = policy.config, torch.Generator().manual_seed(1)
     times = []
     for i in range(steps + 1):
-        states = torch.randn(1, cfg.proprio_history, 14, generator=g)
-        frames = torch.rand(1, cfg.image_history_frames, 3, *image, generator=g)
+        states = torch.randn(1, cfg.proprio_history, 14, generator=g).to(device)
+        frames = torch.rand(1, cfg.image_history_frames, 3, *image, generator=g).to(device)
+        sync(device)
         start = time.perf_counter()
         policy.model(states, policy.model.camera_features([frames]))
+        sync(device)
         if i:
             times.append(time.perf_counter() - start)
     return 1000 * statistics.median(times)
 
 
-def bench(name, kind, policy, batch_size, image, train_repeats, infer_steps):
+def bench(name, kind, policy, batch_size, image, train_repeats, infer_steps, device="cpu"):
     params = sum(p.numel() for p in policy.parameters())
-    step_s = time_train_step(policy, train_batch(policy, batch_size, image), train_repeats)
-    row = {"preset": name, "policy": kind, "image": list(image), "batch": batch_size,
+    step_s = time_train_step(policy, train_batch(policy, batch_size, image, device), train_repeats, device)
+    row = {"preset": name, "policy": kind, "image": list(image), "batch": batch_size, "device": device,
            "params_M": round(params / 1e6, 2), "train_step_s": round(step_s, 3)}
     if kind == "viper":
-        med, mean = time_inference(policy, image, infer_steps)
+        med, mean = time_inference(policy, image, infer_steps, device)
+        no_cache = time_inference_without_cache(policy, image, max(1, infer_steps // 2), device)
         row.update(ms_per_action=round(med, 1), mu=policy.config.n_action_steps,
-                   ms_per_action_no_feature_cache=round(time_inference_without_cache(policy, image, infer_steps // 2), 1))
+                   ms_per_action_no_feature_cache=round(no_cache, 1))
     else:
         chunk_cfg = policy.config
         n = chunk_cfg.n_action_steps
         chunk_cfg.n_action_steps = 1  # one query per step: the ms a mu=1 / ensembled ACT pays per action
         policy.reset()
-        med, _ = time_inference(policy, image, infer_steps)
+        med, _ = time_inference(policy, image, infer_steps, device)
         chunk_cfg.n_action_steps = n
         policy.reset()
-        _, amortised = time_inference(policy, image, max(infer_steps, n))
+        _, amortised = time_inference(policy, image, max(infer_steps, n), device)
         row.update(ms_per_query=round(med, 1), ms_per_action_chunked=round(amortised, 2), n_action_steps=n)
     print(json.dumps(row), flush=True)
     return row
@@ -137,16 +160,24 @@ def main():
     ap.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))
     ap.add_argument("--train-repeats", type=int, default=3)
     ap.add_argument("--infer-steps", type=int, default=20)
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N: both policies run there")
+    ap.add_argument("--batch", type=int, default=None, help="train batch for every preset (default: the preset's)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/policy.json"))
     args = ap.parse_args()
+    if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
+        ap.error(f"--device {args.device}: no CUDA device here (torch.cuda.is_available() is False)")
     rows = []
     for name in args.presets:
         image, batch_size, viper_kw, act_kw = PRESETS[name]
+        batch_size = args.batch or batch_size
         for kind, kw in (("viper", viper_kw), ("act", act_kw)):
             torch.manual_seed(0)
-            rows.append(bench(name, kind, make(kind, image, kw), batch_size, image, args.train_repeats, args.infer_steps))
+            rows.append(bench(name, kind, make(kind, image, kw, args.device), batch_size, image, args.train_repeats,
+                              args.infer_steps, args.device))
+    card = torch.cuda.get_device_name(args.device) if torch.device(args.device).type == "cuda" else None
     result = {"machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
-              "torch": torch.__version__, "cuda": torch.cuda.is_available(), "rows": rows}
+              "torch": torch.__version__, "cuda": torch.cuda.is_available(), "device": args.device, "card": card,
+              "rows": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")

@@ -1,0 +1,61 @@
+"""The committed benchmark scripts that report issue 13's cost figures run and record what they claim."""
+
+import importlib.util
+import json
+import subprocess
+import sys
+
+from helpers import ROOT, SMALL, SUBPROCESS_ENV
+
+
+def load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_policy_times_viper_and_act_side_by_side(tmp_path, monkeypatch):
+    """One run, both policies, the same image, batch and device; the batch override applies to both."""
+    bench_policy = load("bench_policy")
+    viper = {k: v for k, v in SMALL.items() if k != "dropout"}
+    act = dict(dim_model=32, n_heads=4, dim_feedforward=64, n_encoder_layers=1, n_decoder_layers=1,
+               chunk_size=10, n_action_steps=10)
+    monkeypatch.setitem(bench_policy.PRESETS, "tiny", ((32, 48), 2, viper, act))
+    out = tmp_path / "policy.json"
+    monkeypatch.setattr(sys, "argv", ["bench_policy.py", "--presets", "tiny", "--batch", "3", "--train-repeats", "1",
+                                      "--infer-steps", "2", "--out", str(out)])
+    bench_policy.main()
+    result = json.loads(out.read_text())
+    assert result["device"] == "cpu" and result["card"] is None
+    rows = {row["policy"]: row for row in result["rows"]}
+    assert set(rows) == {"viper", "act"}
+    for row in rows.values():
+        assert row["preset"] == "tiny" and row["batch"] == 3 and row["image"] == [32, 48] and row["device"] == "cpu"
+        assert row["train_step_s"] > 0 and row["params_M"] > 0
+    assert rows["viper"]["ms_per_action"] > 0 and rows["viper"]["ms_per_action_no_feature_cache"] > 0
+    assert rows["viper"]["mu"] == 1
+    assert rows["act"]["ms_per_query"] > 0 and rows["act"]["n_action_steps"] == 10
+
+
+def test_bench_policy_refuses_cuda_without_a_card(tmp_path):
+    """Hidden cards (CUDA_VISIBLE_DEVICES=""): a clear error before any model is built, no result file."""
+    cmd = [sys.executable, ROOT / "benchmarks" / "bench_policy.py", "--device", "cuda", "--presets", "paper",
+           "--out", tmp_path / "x.json"]
+    proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, cwd=ROOT, timeout=300,
+                          env={**SUBPROCESS_ENV, "CUDA_VISIBLE_DEVICES": ""})
+    assert proc.returncode == 2 and "--device cuda: no CUDA device" in proc.stderr
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_pooled_paper_preset_is_the_paper_preset_with_pooled_tokens():
+    """`viper_paper_pool2.json` is the documented token-pooling deviation and nothing else, and the
+    benchmark's `paper-pool2` row times the same change."""
+    paper = json.loads((ROOT / "configs" / "viper_paper.json").read_text())
+    pooled = json.loads((ROOT / "configs" / "viper_paper_pool2.json").read_text())
+    assert "image_token_pool" not in paper["policy"]
+    assert pooled["policy"].pop("image_token_pool") == 2
+    assert pooled == paper
+    presets = load("bench_policy").PRESETS
+    assert presets["paper-pool2"][2] == {"image_token_pool": 2} and presets["paper"][2] == {}
+    assert presets["paper-pool2"][:2] == presets["paper"][:2] and presets["paper-pool2"][3] == presets["paper"][3]

@@ -4,12 +4,14 @@ the train step time, ms per action (closed loop, mu = 1) and success on 20 held-
 (100000+), with the card's name.
 
     .venv/bin/python benchmarks/gpu_paper_preset.py --out outputs/gpu_paper [--minutes 8]
+        [--config viper_paper_pool2.json]
 
 The 8 minutes are steps calibrated on the card itself: a 30-step lerobot-train run measures the
 step time, then the real run trains for minutes * 60 / step-time steps (both figures reported).
 Exits with a clear message (code 3) where there is no CUDA device. The paper preset loads
 ImageNet weights for ResNet-18 (torchvision's cache or a download); `--no-pretrained` trains the
-backbone from scratch with its own defaults (trained BatchNorm, whole backbone).
+backbone from scratch with its own defaults (trained BatchNorm, whole backbone). ACT beside it on
+the same card, per step and per query: `benchmarks/bench_policy.py --device cuda` (a few minutes).
 """
 
 import argparse
@@ -45,6 +47,8 @@ def main() -> int:
     ap.add_argument("--eval-episodes", type=int, default=20)
     ap.add_argument("--workers", type=int, default=8, help="recording worker processes")
     ap.add_argument("--no-pretrained", action="store_true", help="ResNet-18 from scratch (no weights needed)")
+    ap.add_argument("--config", default="viper_paper.json", choices=["viper_paper.json", "viper_paper_pool2.json"],
+                    help="preset in configs/ (viper_paper_pool2.json: image_token_pool=2)")
     args = ap.parse_args()
     if not torch.cuda.is_available():
         print("gpu_paper_preset: no CUDA device (torch.cuda.is_available() is False); this benchmark measures "
@@ -58,8 +62,8 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     data = args.out / "data"
     result = {"card": torch.cuda.get_device_name(0), "task": TASK, "image_size": [480, 640],
-              "config": "configs/viper_paper.json", "pretrained": not args.no_pretrained}
-    common = [f"--config_path={ROOT / 'configs' / 'viper_paper.json'}", f"--dataset.root={data}", "--log_freq=10",
+              "config": f"configs/{args.config}", "pretrained": not args.no_pretrained}
+    common = [f"--config_path={ROOT / 'configs' / args.config}", f"--dataset.root={data}", "--log_freq=10",
               *(["--policy.pretrained_backbone_weights=null"] if args.no_pretrained else [])]
     start = time.perf_counter()
     with open(args.out / "log.txt", "ab") as log:

@@ -59,3 +59,17 @@ def test_pooled_paper_preset_is_the_paper_preset_with_pooled_tokens():
     presets = load("bench_policy").PRESETS
     assert presets["paper-pool2"][2] == {"image_token_pool": 2} and presets["paper"][2] == {}
     assert presets["paper-pool2"][:2] == presets["paper"][:2] and presets["paper-pool2"][3] == presets["paper"][3]
+
+
+def test_gpu_paper_preset_exits_clearly_without_a_card(tmp_path):
+    """No card: exit code 3 and a message, nothing recorded or trained; an unknown preset is refused first."""
+    script = ROOT / "benchmarks" / "gpu_paper_preset.py"
+    env = {**SUBPROCESS_ENV, "CUDA_VISIBLE_DEVICES": ""}
+    out = tmp_path / "gpu"
+    proc = subprocess.run([sys.executable, str(script), "--out", str(out), "--config", "viper_paper_pool2.json"],
+                          capture_output=True, text=True, cwd=ROOT, timeout=300, env=env)
+    assert proc.returncode == 3 and "no CUDA device" in proc.stderr
+    assert not out.exists()
+    proc = subprocess.run([sys.executable, str(script), "--out", str(out), "--config", "viper_cpu_state.json"],
+                          capture_output=True, text=True, cwd=ROOT, timeout=300, env=env)
+    assert proc.returncode == 2 and "viper_cpu_state.json" in proc.stderr

@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 
+import pytest
 from helpers import ROOT, SMALL, SUBPROCESS_ENV
 
 
@@ -38,6 +39,7 @@ def test_bench_policy_times_viper_and_act_side_by_side(tmp_path, monkeypatch):
     assert rows["act"]["ms_per_query"] > 0 and rows["act"]["n_action_steps"] == 10
 
 
+@pytest.mark.slow  # runs the script's command line
 def test_bench_policy_refuses_cuda_without_a_card(tmp_path):
     """Hidden cards (CUDA_VISIBLE_DEVICES=""): a clear error before any model is built, no result file."""
     cmd = [sys.executable, ROOT / "benchmarks" / "bench_policy.py", "--device", "cuda", "--presets", "paper",
@@ -61,6 +63,7 @@ def test_pooled_paper_preset_is_the_paper_preset_with_pooled_tokens():
     assert presets["paper-pool2"][:2] == presets["paper"][:2] and presets["paper-pool2"][3] == presets["paper"][3]
 
 
+@pytest.mark.slow  # runs the script's command line
 def test_gpu_paper_preset_exits_clearly_without_a_card(tmp_path):
     """No card: exit code 3 and a message, nothing recorded or trained; an unknown preset is refused first."""
     script = ROOT / "benchmarks" / "gpu_paper_preset.py"

@@ -164,12 +164,14 @@ def main():
     ap.add_argument("--batch", type=int, default=None, help="train batch for every preset (default: the preset's)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/policy.json"))
     args = ap.parse_args()
+    if args.batch is not None and args.batch < 1:
+        ap.error(f"--batch must be a positive integer, got {args.batch}")
     if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
         ap.error(f"--device {args.device}: no CUDA device here (torch.cuda.is_available() is False)")
     rows = []
     for name in args.presets:
         image, batch_size, viper_kw, act_kw = PRESETS[name]
-        batch_size = args.batch or batch_size
+        batch_size = batch_size if args.batch is None else args.batch
         for kind, kw in (("viper", viper_kw), ("act", act_kw)):
             torch.manual_seed(0)
             rows.append(bench(name, kind, make(kind, image, kw, args.device), batch_size, image, args.train_repeats,

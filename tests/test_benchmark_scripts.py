@@ -40,14 +40,18 @@ def test_bench_policy_times_viper_and_act_side_by_side(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow  # runs the script's command line
-def test_bench_policy_refuses_cuda_without_a_card(tmp_path):
-    """Hidden cards (CUDA_VISIBLE_DEVICES=""): a clear error before any model is built, no result file."""
+def test_bench_policy_refuses_cuda_without_a_card_and_a_bad_batch(tmp_path):
+    """Hidden cards (CUDA_VISIBLE_DEVICES=""): a clear error before any model is built, no result
+    file; a batch of 0 is refused the same way."""
     cmd = [sys.executable, ROOT / "benchmarks" / "bench_policy.py", "--device", "cuda", "--presets", "paper",
            "--out", tmp_path / "x.json"]
     proc = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, cwd=ROOT, timeout=300,
                           env={**SUBPROCESS_ENV, "CUDA_VISIBLE_DEVICES": ""})
     assert proc.returncode == 2 and "--device cuda: no CUDA device" in proc.stderr
     assert not (tmp_path / "x.json").exists()
+    proc = subprocess.run([*map(str, cmd[:2]), "--batch", "0", "--out", str(tmp_path / "x.json")], capture_output=True,
+                          text=True, cwd=ROOT, timeout=300, env=SUBPROCESS_ENV)
+    assert proc.returncode == 2 and "--batch must be a positive integer, got 0" in proc.stderr
 
 
 def test_pooled_paper_preset_is_the_paper_preset_with_pooled_tokens():

@@ -166,7 +166,8 @@ def main():
     args = ap.parse_args()
     if args.batch is not None and args.batch < 1:
         ap.error(f"--batch must be a positive integer, got {args.batch}")
-    if torch.device(args.device).type == "cuda" and not torch.cuda.is_available():
+    on_cuda = torch.device(args.device).type == "cuda"
+    if on_cuda and not torch.cuda.is_available():
         ap.error(f"--device {args.device}: no CUDA device here (torch.cuda.is_available() is False)")
     rows = []
     for name in args.presets:
@@ -176,7 +177,7 @@ def main():
             torch.manual_seed(0)
             rows.append(bench(name, kind, make(kind, image, kw, args.device), batch_size, image, args.train_repeats,
                               args.infer_steps, args.device))
-    card = torch.cuda.get_device_name(args.device) if torch.device(args.device).type == "cuda" else None
+    card = torch.cuda.get_device_name(args.device) if on_cuda else None
     result = {"machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
               "torch": torch.__version__, "cuda": torch.cuda.is_available(), "device": args.device, "card": card,
               "rows": rows}

@@ -15,7 +15,6 @@ keep moving while the queue is empty). One line per episode is appended to the r
 import argparse
 import json
 import os
-import platform
 import socket
 import threading
 import time
@@ -32,6 +31,7 @@ from lerobot_policy_viper.modeling_viper import ViperPolicy
 from lerobot_policy_viper.tasks.closed_loop import make_env, run_episode
 from lerobot_policy_viper.tasks.constants import CONTROL_FPS, EPISODE_STEPS
 from lerobot_policy_viper.tasks.recording import Recording
+from lerobot_policy_viper.bench.machine import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 EVAL_SEED = 100_000
@@ -108,7 +108,7 @@ def main() -> None:
                 row = (sync_episode(args, recording, seed) if mode == "sync"
                        else async_episode(args, recording, seed, mode, port, servicer))
                 row = {"mode": mode, "seed": seed, **row, "checkpoint": os.path.relpath(args.checkpoint, ROOT),
-                       "machine": f"{platform.machine()} {os.cpu_count()}-core CPU", "note": args.note}
+                       "machine": machine(), "note": args.note}
                 with open(args.out, "a") as f:
                     f.write(json.dumps(row) + "\n")
                 print(row, flush=True)

@@ -1,15 +1,19 @@
-"""The demo's training (`make demo`: configs/viper_cpu_state.json, the real lerobot-train) with the
-plugin's window cache and with LeRobot 0.6.1's own reader (`LEROBOT_POLICY_VIPER_WINDOW_CACHE=0`),
-run after one another in one invocation, in alternating order, so that the two are compared as a
-ratio on the same machine state (issue 13: the demo's training time measured again).
+"""What data loading costs the demo's training (`make demo`: configs/viper_cpu_state.json, the real
+lerobot-train): the plugin's window cache against LeRobot 0.6.1's own reader
+(`LEROBOT_POLICY_VIPER_WINDOW_CACHE=0`), each with no loader workers and with the preset's own
+number, run after one another in one invocation, the order alternating between repeats, so that
+they compare as ratios on the same machine state.
 
     .venv/bin/python benchmarks/bench_demo_train.py --data outputs/demo/data/TransferCube-v0 \\
-        [--steps 150] [--repeats 1] [--note "nothing else running"]
+        [--steps 150] [--repeats 1] [--workers 0 2] [--note "nothing else running"]
 
 Per run: LeRobot's own per-step meters from its log lines (`updt_s`: forward, backward and optimizer;
 `data_s`: waiting for the next batch), averaged over the logged windows after the first, and the
-wall-clock of the whole command (start-up included). Needs a recorded state dataset (`make demo`
-or `viper-record --task TransferCube-v0 --episodes 50`).
+wall-clock of the whole command (start-up included). LeRobot's `data_s` hides what loader workers
+cost, because they run beside the training step on the same cores and slow it instead: so the
+data share of a step at W workers is measured as 1 - updt_s(0 workers) / step_s(W), the part of a
+step that a step without any concurrent loading would not spend (`data_share_pct`). Needs a
+recorded state dataset (`make demo` or `viper-record --task TransferCube-v0 --episodes 50`).
 """
 
 import argparse
@@ -29,13 +33,14 @@ CONFIG = ROOT / "configs" / "viper_cpu_state.json"
 METERS = re.compile(rb"updt_s:([0-9.]+) data_s:([0-9.]+)")
 
 
-def train(data: Path, steps: int, cache: bool, log_freq: int = 25) -> dict:
-    """One lerobot-train run of the demo's config; its meters and wall-clock."""
+def train(data: Path, steps: int, cache: bool, workers: int, log_freq: int = 25) -> dict:
+    """One lerobot-train run of the demo's config with `workers` loader workers; its meters and
+    wall-clock."""
     env = {**os.environ, "LEROBOT_POLICY_VIPER_WINDOW_CACHE": "1" if cache else "0", "HF_HUB_OFFLINE": "1"}
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [str(BIN / "lerobot-train"), f"--config_path={CONFIG}", f"--dataset.root={data}",
                f"--output_dir={Path(tmp) / 'train'}", "--policy.device=cpu", f"--steps={steps}",
-               f"--log_freq={log_freq}", f"--save_freq={steps}", "--save_checkpoint=false"]
+               f"--log_freq={log_freq}", f"--save_freq={steps}", "--save_checkpoint=false", f"--num_workers={workers}"]
         start = time.perf_counter()
         proc = subprocess.run(cmd, capture_output=True, env=env)
         wall = time.perf_counter() - start
@@ -45,34 +50,54 @@ def train(data: Path, steps: int, cache: bool, log_freq: int = 25) -> dict:
     if not meters:
         sys.exit("no updt_s/data_s lines in lerobot-train's output: raise --steps")
     updt, data_s = statistics.mean(m[0] for m in meters), statistics.mean(m[1] for m in meters)
-    return {"window_cache": cache, "steps": steps, "updt_s": round(updt, 3), "data_s": round(data_s, 4),
-            "step_s": round(updt + data_s, 3), "data_share_pct": round(100 * data_s / (updt + data_s), 1),
-            "wall_s": round(wall, 1)}
+    return {"window_cache": cache, "num_workers": workers, "steps": steps, "updt_s": round(updt, 3),
+            "data_s": round(data_s, 4), "step_s": round(updt + data_s, 3), "wall_s": round(wall, 1)}
+
+
+def summarise(runs: list[dict]) -> dict:
+    """Per (cache, workers): mean meters, and the data share of a step against the uncontended
+    update (the same cache's runs with no workers)."""
+    rows = {}
+    for cache in (True, False):
+        base = [r["updt_s"] for r in runs if r["window_cache"] is cache and r["num_workers"] == 0]
+        for workers in sorted({r["num_workers"] for r in runs}):
+            same = [r for r in runs if r["window_cache"] is cache and r["num_workers"] == workers]
+            if not same:
+                continue
+            row = {k: round(statistics.mean(r[k] for r in same), 4) for k in ("updt_s", "data_s", "step_s", "wall_s")}
+            if base:
+                row["data_share_pct"] = round(100 * (1 - statistics.mean(base) / row["step_s"]), 1)
+            rows[f"{'cache' if cache else 'lerobot_reader'}/workers{workers}"] = row
+    return rows
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, required=True, help="a recorded state dataset (LeRobotDataset root)")
     ap.add_argument("--steps", type=int, default=150)
-    ap.add_argument("--repeats", type=int, default=1, help="pairs of runs (order alternates)")
+    ap.add_argument("--repeats", type=int, default=1, help="rounds of runs (order alternates)")
+    ap.add_argument("--workers", type=int, nargs="+", default=[0, json.loads(CONFIG.read_text())["num_workers"]],
+                    help="loader worker counts to run (default: 0 and the preset's)")
+    ap.add_argument("--no-reader", action="store_true", help="skip LeRobot's own reader (the cache only)")
     ap.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "demo_train_window_cache.json")
     args = ap.parse_args()
     if not (args.data / "meta" / "info.json").is_file():
         sys.exit(f"--data {args.data}: not a LeRobotDataset root (no meta/info.json)")
+    if min(args.workers) < 0:
+        sys.exit(f"--workers {args.workers}: worker counts must be >= 0")
+    from lerobot_policy_viper.bench.machine import machine
+    from lerobot_policy_viper.bench.runner import commit
+
+    configs = [(cache, w) for cache in ((True,) if args.no_reader else (True, False)) for w in args.workers]
     runs = []
     for i in range(args.repeats):
-        for cache in ((True, False) if i % 2 == 0 else (False, True)):
-            runs.append(train(args.data, args.steps, cache))
+        for cache, workers in (configs if i % 2 == 0 else configs[::-1]):
+            runs.append(train(args.data, args.steps, cache, workers))
             print(runs[-1], flush=True)
-
-    def mean(key, cache):
-        return statistics.mean(r[key] for r in runs if r["window_cache"] is cache)
-
     summary = {"command": "benchmarks/bench_demo_train.py " + " ".join(sys.argv[1:]).replace(str(ROOT) + "/", ""),
-               "config": str(CONFIG.relative_to(ROOT)), "note": args.note, "runs": runs,
-               "step_s_ratio_reader_over_cache": round(mean("step_s", False) / mean("step_s", True), 2),
-               "machine": f"{os.cpu_count()} CPU cores, no GPU"}
+               "config": str(CONFIG.relative_to(ROOT)), "note": args.note, "machine": machine(), "commit": commit(),
+               "summary": summarise(runs), "runs": runs}
     args.out.write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=1))
 

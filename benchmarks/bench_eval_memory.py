@@ -11,13 +11,13 @@ its children). Results: benchmarks/results/eval_memory.json.
 
 import argparse
 import json
-import platform
 import re
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from lerobot_policy_viper.bench.machine import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -69,7 +69,7 @@ def main() -> None:
     result = {"command": "benchmarks/bench_eval_memory.py --settings " + args.settings,
               "policy": "Viper state preset (configs/viper_cpu_state.json), 3.3M parameters",
               "task": "TransferCube-v0, obs_type=state, 400-step episodes",
-              "machine": f"{platform.machine()}, 2-core CPU, 24 GB; {args.note}", "rows": rows}
+              "machine": f"{machine()}; {args.note}", "rows": rows}
     args.out.write_text(json.dumps(result, indent=1))
     print(f"wrote {args.out}")
 

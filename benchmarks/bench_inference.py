@@ -32,7 +32,6 @@ Usage:
 import argparse
 import contextlib
 import json
-import platform
 import statistics
 import sys
 import time
@@ -44,6 +43,7 @@ from lerobot_policy_viper import modeling_viper
 
 sys.path.insert(0, str(Path(__file__).parent))
 from profile_policy import PRESETS, make, observation  # noqa: E402
+from lerobot_policy_viper.bench.machine import machine
 
 VARIANTS = ("shipped", "nchw", "mha_fastpath", "eval_walk", "before", "compile", "token_pool2", "fuse_bn",
             "fx_inference", "act")
@@ -150,7 +150,7 @@ def main():
     for preset in args.presets:
         rows.append(bench_preset(preset, args.variants, args.rounds, args.steps))
         print(json.dumps(rows[-1]), flush=True)
-        result = {"machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
+        result = {"machine": f"{machine()}, {torch.get_num_threads()} torch threads",
                   "torch": torch.__version__, "command": " ".join(sys.argv), "note": args.note, "rows": rows}
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1))

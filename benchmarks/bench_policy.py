@@ -14,7 +14,6 @@ minutes on one card.
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.modeling_viper import ViperPolicy
+from lerobot_policy_viper.bench.machine import machine
 
 CAMERA = f"{OBS_IMAGES}.top"
 # name -> (image (h, w), batch, Viper overrides, ACT overrides)
@@ -178,7 +178,7 @@ def main():
             rows.append(bench(name, kind, make(kind, image, kw, args.device), batch_size, image, args.train_repeats,
                               args.infer_steps, args.device))
     card = torch.cuda.get_device_name(args.device) if on_cuda else None
-    result = {"machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
+    result = {"machine": f"{machine()}, {torch.get_num_threads()} torch threads",
               "torch": torch.__version__, "cuda": torch.cuda.is_available(), "device": args.device, "card": card,
               "rows": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)

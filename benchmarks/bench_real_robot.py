@@ -10,7 +10,6 @@ and its default 100). Weights are random: latency does not depend on them.
 import argparse
 import json
 import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.modeling_viper import ViperPolicy
+from lerobot_policy_viper.bench.machine import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 JOINTS, CAMERAS, SIZE = 6, ("front", "wrist"), (96, 128)
@@ -94,7 +94,7 @@ def main() -> None:
             print(row, flush=True)
     result = {"what": "ms per action, 6 joints + two 96x128 cameras, LeRobot pre/post-processors, batch 1",
               "viper_config": VIPER, "act_config": ACT, "steps": args.steps,
-              "machine": f"{platform.machine()} {os.cpu_count()}-core CPU, no GPU, torch {torch.__version__}, "
+              "machine": f"{machine()}, "
                          f"{torch.get_num_threads()} threads", "note": args.note, "rows": rows}
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}")

@@ -23,7 +23,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -31,6 +30,7 @@ import time
 from pathlib import Path
 
 from lerobot_policy_viper.bench.stats import wilson
+from lerobot_policy_viper.bench.machine import machine
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
@@ -190,7 +190,7 @@ def report(args) -> None:
     rows = [json.loads(line) for line in (args.out / "results.jsonl").read_text().splitlines()]
     summary = {"task": TASK, "data": "50 scripted demos, 96x128 top camera + joints, no environment state",
                "eval": f"{args.episodes} episodes, seeds {EVAL_SEED}+, lerobot-eval, env viper_aloha pixels_agent_pos",
-               "machine": f"{platform.machine()} {os.cpu_count()}-core CPU, no GPU", "policies": {}}
+               "machine": machine(), "policies": {}}
     fig, ax = plt.subplots(figsize=(6, 4))
     for policy in POLICIES:
         runs = sorted({r.get("run", 1) for r in rows if r["policy"] == policy})

@@ -14,7 +14,6 @@ split never sees. Results: one JSON per run (`--out`), with the machine and what
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from lerobot.utils.feature_utils import dataset_to_policy_features
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.modeling_viper import ViperPolicy
 from lerobot_policy_viper.processor_viper import make_viper_pre_post_processors
+from lerobot_policy_viper.bench.machine import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = ROOT / "configs" / "viper_cpu_pixels.json"
@@ -133,7 +133,7 @@ def main() -> None:
     out = {"command": "benchmarks/diagnose_camera.py " + " ".join(f"--variant {v}" for v in args.variant)
            + f" --steps {args.steps} --batch-size {args.batch_size}",
            "dataset": {"root_name": args.root.name, "note": "50 TransferCube demos, 96x128 top camera + joints"},
-           "machine": f"{platform.machine()}, {torch.get_num_threads()} torch threads; {args.note}",
+           "machine": f"{machine()}, {torch.get_num_threads()} torch threads; {args.note}",
            "results": results}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1))

@@ -19,7 +19,6 @@ import json
 import re
 import shutil
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path

@@ -33,7 +33,6 @@ parts (or not at all where nothing is left). Usage:
 import argparse
 import contextlib
 import json
-import platform
 import statistics
 import sys
 import tempfile
@@ -57,6 +56,7 @@ from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_policy import train_batch  # noqa: E402
+from lerobot_policy_viper.bench.machine import machine
 
 SMALL = {"dim_model": 256, "n_heads": 8, "dim_feedforward": 1024, "n_layers": 4, "joint_embed_dim": 32}
 SMALL_ACT = {"dim_model": 256, "n_heads": 8, "dim_feedforward": 1024, "n_encoder_layers": 4, "n_decoder_layers": 1}
@@ -322,7 +322,7 @@ def main():
 
 
 def write(args, rows):
-    result = {"machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
+    result = {"machine": f"{machine()}, {torch.get_num_threads()} torch threads",
               "torch": torch.__version__, "command": " ".join(sys.argv), "note": args.note, "rows": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))

@@ -10,7 +10,8 @@ from helpers import SMALL
 from lerobot_policy_viper.bench import grid as grid_mod
 from lerobot_policy_viper.bench import probe as probe_mod
 from lerobot_policy_viper.bench.cli import main, timing
-from lerobot_policy_viper.bench.grid import POLICIES, Cell, PolicySpec, Track, grid
+from lerobot_policy_viper.bench.grid import _ACT, POLICIES, Cell, PolicySpec, Track, grid
+from lerobot_policy_viper.bench.machine import ISA_FLAGS, cpu_key, machine, machine_info
 from lerobot_policy_viper.bench.report import write_report
 from lerobot_policy_viper.bench.runner import (Training, best_lrs, checkpoint_curve, evaluate, finished_cells,
                                                measured_eval_min, read_jsonl, run_cell, stage_counts)
@@ -108,7 +109,7 @@ def test_the_plan_times_each_evaluation_as_the_finished_cells_measured_it(tmp_pa
     assert "Insertion-v0/camera/viper/seed0" in (out := capsys.readouterr().out) and ": ~100 min" in out
 
 
-def _row(task, policy, pct, track="state", lr=None, mode="default", seed=0, stages=True):
+def _row(task, policy, pct, track="state", lr=None, mode="default", seed=0, stages=True, cpu="CPU A [1/1] avx2"):
     k = round(pct / 2)
     evals = [{"mode": mode, "mark_min": m, "step": 100 * m, "train_min": m, "successes": k // (1 + (m == 10)),
               "episodes": 50, "success_pct": 2.0 * (k // (1 + (m == 10))), "wilson95_pct": wilson(k // (1 + (m == 10)), 50),
@@ -118,7 +119,7 @@ def _row(task, policy, pct, track="state", lr=None, mode="default", seed=0, stag
     return {"cell": Cell(task, policy, track, seed, lr, 10 if lr else None).key, "task": task, "policy": policy,
             "track": track, "seed": seed, "lr": lr, "lr_from_search": None, "budget_min": 20, "train_steps": 2000,
             "train_s": 1200, "s_per_step": 0.6, "samples_per_s": 53.3, "policy_type": policy, "evals": evals,
-            "eval_seed": 100000, "note": "test"}
+            "eval_seed": 100000, "note": "test", **({"cpu": cpu} if cpu else {})}
 
 
 def test_report_from_the_results_file_alone(tmp_path):
@@ -155,7 +156,7 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert "| viper (default) | 88% [76, 94] | 7.8 | 3.30M | 0.60 | 53.30 |" in report  # the state track's file
     assert ("ms/action (camera track): `viper-bench timing`, every policy and mode of the track in one process, "
             "mean over 100") in report and "commit def5678; quiet." in report
-    assert "Viper 88% vs act (chunk) 20%: Viper better" in report
+    assert "Viper 88% vs act (chunk) 20%: Viper better." in report  # one CPU model: nothing to add
     assert "Viper 88% vs act (ensemble) 84%: no measurable difference" in report
     assert "Table II layout" in report and "viper-actions-only (default) | 70%" in report
     table2 = report.split("## Table II layout")[1].split("\n## ")[0]  # with its verdicts and stage table
@@ -190,6 +191,19 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert f"| {len(rows)}: TransferCube-v0/state/viper/seed0, " in report and "| not recorded | not recorded | test |" in report
     png = (tmp_path / "out" / "curve_TransferCube-v0_state.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_comparison_says_when_its_cells_trained_on_different_cpus(tmp_path):
+    results = tmp_path / "results.jsonl"
+    viper = _row("TransferCube-v0", "viper", 88, cpu=None)
+    viper.update(cpu_likely="CPU B [2/2] avx2", cpu_likely_why="its s/step matches that CPU's")
+    rows = [viper, _row("TransferCube-v0", "act", 20, mode="chunk"), _row("TransferCube-v0", "dp", 10, cpu=None)]
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    report = write_report(results, tmp_path / "out").read_text()
+    assert ("Viper 88% vs act (chunk) 20%: Viper better (different CPUs: CPU B [2/2] avx2 / CPU A [1/1] avx2, "
+            "inferred).") in report
+    assert "Viper 88% vs dp (default) 10%: Viper better (a CPU model not recorded)." in report
+    assert "CPU B [2/2] avx2 (inferred: its s/step matches that CPU's)" in report
 
 
 def test_timing_refuses_results_whose_models_are_not_on_disk(tmp_path, capsys):
@@ -239,15 +253,42 @@ def test_probe_times_a_fixed_workload_and_the_report_shows_the_days_speed(tmp_pa
     results.write_text(json.dumps(_row("TransferCube-v0", "viper", 88)) + "\n")  # a cell from before the probe
     assert "## Machine speed" not in write_report(results, tmp_path / "out").read_text()
     assert main(["probe", "--note", "test", "--results", str(results)]) == 0
-    assert "s per ResNet-18 training step (batch 8, 96x128)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "ResNet-18 step" in out and "Viper camera step" in out and "ACT camera step" in out
     (line,) = read_jsonl(tmp_path / "probes.jsonl")
-    assert 0 < line["probe_s"] < 60 and line["note"] == "test" and "CPU cores" in line["machine"]
+    assert 0 < line["probe_s"] == line["resnet18_s"] < 60 and line["note"] == "test"
+    assert 0 < line["act_camera_step_s"] < 60 and 0 < line["viper_camera_step_s"] < 120
+    assert line["cpu"] == cpu_key(machine_info()) and line["cpu"] in line["machine"]
     row = _row("TransferCube-v0", "act", 20, mode="chunk")
     row["probe_s"] = 0.25
     results.write_text(json.dumps(row) + "\n")
     section = write_report(results, tmp_path / "out").read_text().split("## Machine speed")[1].split("\n## ")[0]
-    assert "| TransferCube-v0/state/act/seed0 | 0.250 | 0.60 | 2.4 |" in section
-    assert f"| {line['time']} | {line['probe_s']:.3f} | test |" in section
+    assert "| TransferCube-v0/state/act/seed0 | CPU A [1/1] avx2 | 0.250 | 0.60 | 2.4 | - |" in section
+    steps = f"{line['viper_camera_step_s']:.2f} / {line['act_camera_step_s']:.2f}"
+    assert f"| {line['time']} | {line['cpu']} | {line['probe_s']:.3f} | {steps} | test |" in section
+
+
+def test_machine_names_the_cpu_model_and_its_vector_instruction_sets():
+    info = machine_info()
+    assert info["cpu_model"] and info["cpu_model"] != "unknown" and info["cores"] >= 1
+    assert set(info["isa"]) <= set(ISA_FLAGS)
+    flags = set(Path("/proc/cpuinfo").read_text().split("\n\n")[0].split("flags")[1].split("\n")[0].split())
+    assert ("avx2" in info["isa"]) == ("avx2" in flags) and ("amx_tile" in info["isa"]) == ("amx_tile" in flags)
+    assert cpu_key(info) in machine() and f"{info['cores']} cores" in machine()
+    other = {**info, "isa": [*info["isa"], "amx_tile"] if "amx_tile" not in info["isa"] else []}
+    assert cpu_key(other) != cpu_key(info)  # the same name with other instruction sets is another machine
+
+
+def test_the_probe_trains_the_camera_tracks_own_policies():
+    viper, act = probe_mod.viper_camera_policy(), probe_mod.act_camera_policy()
+    preset = json.loads((grid_mod.CONFIGS / "viper_cpu_pixels.json").read_text())["policy"]
+    assert viper.config.dim_model == preset["dim_model"] and viper.config.n_layers == preset["n_layers"]
+    flags = probe_mod._flag_values(_ACT)
+    assert act.config.dim_model == flags["dim_model"] == 256 and act.config.n_encoder_layers == flags["n_encoder_layers"]
+    assert act.config.pretrained_backbone_weights is None and act.config.chunk_size == 50
+    for policy in (viper, act):
+        assert tuple(policy.config.image_features["observation.images.top"].shape[1:]) == probe_mod.PROBE_IMAGE
+        assert probe_mod.training_step_s(policy, batch_size=2, repeats=1) > 0
 
 
 def test_stage_counts_read_lerobot_evals_per_episode_max_rewards():
@@ -270,7 +311,9 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
     assert all(e["episodes"] == 2 and 0 <= e["success_pct"] <= 100 for e in row["evals"])
     assert all(sum(e["stage_counts"]) == 2 and e["stage_counts"][-1] == e["successes"] for e in row["evals"])
     assert row["train_s"] >= 0.3 * 60 * 0.5 and row["s_per_step"] > 0 and row["policy_type"] == "viper"
-    assert "CPU cores" in row["machine"] and row["note"] == "test" and row["probe_s"] > 0
+    assert row["cpu"] in row["machine"] and row["note"] == "test" and row["probe_s"] > 0
+    assert row["probe_steps"]["resnet18_s"] == row["probe_s"] and row["probe_steps"]["cpu"] == row["cpu"]
+    assert row["probe_steps"]["viper_camera_step_s"] > 0 and row["probe_steps"]["act_camera_step_s"] > 0
     assert finished_cells(results) == {cell.key}
     # Resuming: the finished training is not run again, nor are the evaluations already on disk.
     commands = (tmp_path / "runs" / cell.key / "command.txt").read_text()
@@ -279,8 +322,8 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
     training.run(tmp_path / "data" / "TransferCube-v0_state", log=None)
     assert (tmp_path / "runs" / cell.key / "command.txt").read_text() == commands
     # The speed probe is the one taken as the training started, not re-measured by a later start.
-    monkeypatch.setattr(probe_mod, "speed_probe", lambda: pytest.fail("a resumed cell measured the probe again"))
-    assert training.probe() == row["probe_s"] == json.loads((tmp_path / "runs" / cell.key / "probe_s.json").read_text())
+    monkeypatch.setattr(probe_mod, "step_probe", lambda: pytest.fail("a resumed cell measured the probe again"))
+    assert training.probe() == row["probe_steps"] == json.loads((tmp_path / "runs" / cell.key / "probe_s.json").read_text())
     again = evaluate(tmp_path, cell, training, tmp_path / "data" / "TransferCube-v0_state", log=None, episodes=2)
     assert [e["success_pct"] for e in again] == [e["success_pct"] for e in row["evals"]]
     assert [e["eval_wall_s"] for e in again] == [e["eval_wall_s"] for e in row["evals"]]  # what it took then
@@ -292,14 +335,14 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
     assert [p["step"] for p in lines] == sorted(map(int, training.times)) and {p["mode"] for p in lines} == {"mu1"}
     marks = {e["step"]: e for e in row["evals"] if e["mode"] == "mu1"}
     for p in lines:
-        assert p["cell"] == cell.key and p["episodes"] == 2 and p["note"] == "test" and "CPU cores" in p["machine"]
+        assert p["cell"] == cell.key and p["episodes"] == 2 and p["note"] == "test" and p["cpu"] in p["machine"]
         if p["step"] in marks:
             assert p["eval_wall_s"] == marks[p["step"]]["eval_wall_s"] and p["success_pct"] == marks[p["step"]]["success_pct"]
     assert checkpoint_curve(tmp_path, cell, curves, "test", episodes=2, batch_size=2) == []
     assert len(curves.read_text().splitlines()) == len(lines)
     # ms per action of the final checkpoint, every mode, in this process, written beside the results.
     measured = json.loads(timing(tmp_path, results, "test", steps=8, track="tiny").read_text())
-    assert measured["note"] == "test" and measured["steps"] == 8 and "CPU cores" in measured["machine"]
+    assert measured["note"] == "test" and measured["steps"] == 8 and measured["cpu"] in measured["machine"]
     assert measured["track"] == "tiny" and (tmp_path / "timing_tiny.json").is_file()
     assert set(measured["ms_per_action"]) == {"tiny/mu1/tiny", "tiny/mu4/tiny"}
     for t in measured["ms_per_action"].values():

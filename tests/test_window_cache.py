@@ -105,3 +105,56 @@ def test_version_gate_and_switch(monkeypatch, lerobot_reader):
     monkeypatch.setenv(window_cache.ENV_SWITCH, "0")
     assert not window_cache.install("0.6.1")
     assert not getattr(DatasetReader._query_hf_dataset, "_viper_window_cache", False)
+
+
+def test_a_pickled_reader_installs_the_cache_where_it_is_unpickled(tmp_path, lerobot_reader):
+    """What a spawned DataLoader worker does with its copy of the dataset: unpickling the reader
+    runs the hook, which installs the cache in that process; the worker's copy builds its own
+    columns (none travel in the pickle)."""
+    import pickle
+
+    window_cache.install()
+    meta = make_synthetic_dataset(tmp_path / "ds", n_episodes=1, length=10, image_size=None).meta
+    ds = LeRobotDataset(repo_id="local/synthetic", root=tmp_path / "ds", delta_timestamps=viper_windows(meta, None))
+    ds[0]
+    assert window_cache.columns_of(ds.reader).columns  # built in this process
+    data = pickle.dumps(ds)
+    window_cache.uninstall()  # as in a process that never imported the plugin
+    assert not getattr(DatasetReader._query_hf_dataset, "_viper_window_cache", False)
+    copy = pickle.loads(data)
+    assert getattr(DatasetReader._query_hf_dataset, "_viper_window_cache", False), "unpickling did not install it"
+    assert getattr(copy.reader, "_viper_window_cache", None) is None
+    assert_same([copy[i] for i in range(len(copy))], [ds[i] for i in range(len(ds))])
+
+
+def test_pickling_without_the_cache_is_lerobots(tmp_path, lerobot_reader):
+    import pickle
+
+    meta = make_synthetic_dataset(tmp_path / "ds", n_episodes=1, length=10, image_size=None).meta
+    ds = LeRobotDataset(repo_id="local/synthetic", root=tmp_path / "ds", delta_timestamps=viper_windows(meta, None))
+    assert "__getstate__" not in vars(DatasetReader)
+    pickle.loads(pickle.dumps(ds))
+    assert not getattr(DatasetReader._query_hf_dataset, "_viper_window_cache", False)
+
+
+@pytest.mark.slow
+def test_lerobot_train_workers_serve_windows_from_the_cache(tmp_path):
+    """The real `lerobot-train` with the presets' two loader workers (LeRobot starts them with
+    "spawn"): every worker process serves its windows from the cache, not only the main one."""
+    import json
+
+    from helpers import BIN, run, small_cli_flags
+
+    make_synthetic_dataset(tmp_path / "ds", repo_id="local/tiny", n_episodes=2, length=40, image_size=None)
+    trace = tmp_path / "trace"
+    with pytest.MonkeyPatch.context() as m:
+        m.setenv(window_cache.ENV_TRACE, str(trace))
+        import helpers
+
+        m.setitem(helpers.SUBPROCESS_ENV, window_cache.ENV_TRACE, str(trace))
+        run([BIN / "lerobot-train", "--dataset.repo_id=local/tiny", f"--dataset.root={tmp_path / 'ds'}",
+             "--policy.type=viper", *small_cli_flags(), "--steps=6", "--batch_size=4", "--num_workers=2",
+             "--save_freq=6", "--log_freq=3", f"--output_dir={tmp_path / 'train'}", "--wandb.enable=false"])
+    served = [json.loads(p.read_text()) for p in trace.glob("*.json")]
+    workers = [s for s in served if s["process"] != "MainProcess"]
+    assert len(workers) == 2, served

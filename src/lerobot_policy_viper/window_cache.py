@@ -12,8 +12,13 @@ lookups into one torch tensor per numeric column, built on first use in each pro
 same `hf_dataset` with LeRobot's own formatting, so every value is bit-identical to LeRobot's
 (`tests/test_window_cache.py` compares whole datasets). Image columns (PNG storage), video keys
 and columns larger than `MAX_COLUMN_BYTES` keep LeRobot's path. It applies to every policy trained
-in a process that imports the plugin (ACT and DP too, so comparisons share one data path). Set
-`LEROBOT_POLICY_VIPER_WINDOW_CACHE=0` to keep LeRobot's own reader.
+in a process that imports the plugin (ACT and DP too, so comparisons share one data path), and
+in every DataLoader worker that reads such a dataset: `lerobot-train` starts its workers with
+"spawn", and a spawned worker never imports the plugin, so `install()` also makes a pickled
+`DatasetReader` carry a hook whose unpickling installs the cache in the worker before the first
+sample is read (`WorkerHook`). Set `LEROBOT_POLICY_VIPER_WINDOW_CACHE=0` to keep LeRobot's own
+reader; set `LEROBOT_POLICY_VIPER_WINDOW_CACHE_TRACE` to a folder to have every process that
+serves a window from the cache write `<pid>.json` there once (which processes use it).
 """
 
 import functools
@@ -29,7 +34,9 @@ PATCHED_VERSIONS = ("0.6",)  # release series whose DatasetReader queries window
 MAX_COLUMN_BYTES = 2**30  # a column is cached only if it takes at most this much memory
 NUMERIC_DTYPES = ("float32", "float64", "int64", "int32", "int16", "int8", "uint8", "bool")
 ENV_SWITCH = "LEROBOT_POLICY_VIPER_WINDOW_CACHE"
+ENV_TRACE = "LEROBOT_POLICY_VIPER_WINDOW_CACHE_TRACE"
 _MARK = "_viper_window_cache"
+_HOOK = "_viper_window_cache_hook"
 
 
 class ColumnCache:
@@ -69,8 +76,22 @@ def _relative(reader, indices: list[int]) -> list[int]:
     return indices if mapping is None else [mapping[i] for i in indices]
 
 
+@functools.cache
+def _trace_served() -> None:
+    """Once per process: `<pid>.json` in the `LEROBOT_POLICY_VIPER_WINDOW_CACHE_TRACE` folder."""
+    folder = os.environ.get(ENV_TRACE)
+    if folder:
+        import json
+        import multiprocessing
+
+        os.makedirs(folder, exist_ok=True)
+        with open(os.path.join(folder, f"{os.getpid()}.json"), "w") as f:
+            json.dump({"pid": os.getpid(), "process": multiprocessing.current_process().name}, f)
+
+
 def query_hf_dataset(original, reader, query_indices: dict[str, list[int]]) -> dict:
     """`DatasetReader._query_hf_dataset` with cached columns; other keys go to `original`."""
+    _trace_served()
     cache, result, rest = columns_of(reader), {}, {}
     video_keys = set(reader._meta.video_keys)  # a property that rebuilds its list on every access
     for key, indices in query_indices.items():
@@ -101,6 +122,37 @@ def needs_patch(version: str) -> bool:
     return in_series(version, PATCHED_VERSIONS)
 
 
+def _install_in_worker() -> None:
+    """What unpickling a `WorkerHook` runs: the window and frame caches in this process too
+    (version-gated and switchable as their `install`s). Returns None, the value the unpickled
+    reader's hook attribute gets."""
+    from . import frame_cache
+
+    install()
+    frame_cache.install()
+
+
+class WorkerHook:
+    """Travels inside every pickled `DatasetReader` (a DataLoader worker's copy of the dataset);
+    unpickling it in a process that never imported the plugin installs the cache there."""
+
+    def __reduce__(self):
+        return (_install_in_worker, ())
+
+
+def reader_state(original, reader) -> dict:
+    """`DatasetReader.__getstate__` while the cache is installed: the reader's state (`original`'s,
+    or its attributes) without its column cache and open frame files (each process opens its own
+    on first use), plus a `WorkerHook`."""
+    from .frame_cache import _MARK as FRAMES
+
+    state = dict(reader.__dict__ if original is None else original(reader))
+    state.pop(_MARK, None)
+    state.pop(FRAMES, None)
+    state[_HOOK] = WorkerHook()
+    return state
+
+
 def _patched(replacement, current):
     @functools.wraps(current)
     def method(self, *args, **kwargs):
@@ -124,6 +176,9 @@ def install(version: str | None = None) -> bool:
         current = getattr(DatasetReader, name)
         if not getattr(current, _MARK, False):
             setattr(DatasetReader, name, _patched(replacement, current))
+    current = vars(DatasetReader).get("__getstate__")  # None: pickled through object's default
+    if not getattr(current, _MARK, False):
+        DatasetReader.__getstate__ = _patched(reader_state, current)
     logging.debug("lerobot_policy_viper: in-memory window cache installed for LeRobot %s", lerobot.__version__)
     return True
 
@@ -136,3 +191,9 @@ def uninstall() -> None:
         current = getattr(DatasetReader, name)
         if getattr(current, _MARK, False):
             setattr(DatasetReader, name, current.original)
+    getstate = vars(DatasetReader).get("__getstate__")
+    if getattr(getstate, _MARK, False):
+        if getstate.original is None:
+            del DatasetReader.__getstate__
+        else:
+            DatasetReader.__getstate__ = getstate.original

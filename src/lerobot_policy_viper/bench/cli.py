@@ -17,7 +17,8 @@ import sys
 from pathlib import Path
 
 from .grid import POLICIES, grid
-from .runner import (Training, append_jsonl, best_lrs, checkpoint_curve, commit, data_dir, finished_cells, machine,
+from .machine import cpu_key, machine, machine_info
+from .runner import (Training, append_jsonl, best_lrs, checkpoint_curve, commit, data_dir, finished_cells,
                      measured_eval_min, read_jsonl, run_cell)
 
 
@@ -68,19 +69,22 @@ def timing(out: Path, results: Path, note: str, steps: int = 200, track: str | N
                              "task": r["task"]}
             print(key, measured[key], flush=True)
     dest = results.parent / ("timing.json" if track is None else f"timing_{track}.json")
-    dest.write_text(json.dumps({"machine": machine(), "commit": commit(), "note": note, "steps": steps,
+    dest.write_text(json.dumps({"machine": machine(), "cpu": cpu_key(machine_info()), "commit": commit(), "note": note,
+                                "steps": steps,
                                 "track": track, "ms_per_action": measured}, indent=1) + "\n")
     return dest
 
 
 def probe(results: Path, note: str) -> dict:
-    """The machine's speed now (`probe.speed_probe`), appended to `probes.jsonl` beside the results."""
+    """The machine's speed now (`probe.step_probe`), appended to `probes.jsonl` beside the results
+    with the machine (CPU model and instruction sets)."""
     import datetime
 
-    from .probe import speed_probe
+    from .probe import step_probe
 
-    line = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "probe_s": speed_probe(),
-            "machine": machine(), "commit": commit(), "note": note}
+    steps = step_probe()
+    line = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "probe_s": steps["resnet18_s"],
+            **steps, "machine": machine(), "cpu": cpu_key(machine_info()), "commit": commit(), "note": note}
     append_jsonl(results.parent / "probes.jsonl", line)
     return line
 
@@ -104,8 +108,9 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--grid", default="state")
     c.add_argument("--only", default=None, help="only cells whose key contains this text")
     c.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
-    pr = sub.add_parser("probe", help="time a fixed workload (a ResNet-18 step on 8 frames): is the machine slow "
-                        "today? Appended to probes.jsonl beside the results")
+    pr = sub.add_parser("probe", help="time fixed workloads (a ResNet-18 step, a Viper and an ACT camera training "
+                        "step, batch 8 at 96x128): is the machine slow today, and which CPU is it? Appended to "
+                        "probes.jsonl beside the results")
     pr.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     rep = sub.add_parser("report", help="tables and plots from the results file")
     rep.add_argument("--dest", type=Path, default=Path("benchmarks/results/bench"))
@@ -145,8 +150,10 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "probe":
             results.parent.mkdir(parents=True, exist_ok=True)
             line = probe(results, args.note)
-            print(f"probe: {line['probe_s']:g} s per ResNet-18 training step (batch 8, 96x128); cells record the "
-                  f"same figure as probe_s")
+            print(f"probe on {line['cpu']}: ResNet-18 step {line['resnet18_s']:g} s, Viper camera step "
+                  f"{line['viper_camera_step_s']:g} s, ACT camera step {line['act_camera_step_s']:g} s (batch 8, 96x128; "
+                  f"Viper/ACT {line['viper_camera_step_s'] / line['act_camera_step_s']:.2f}); cells record the same "
+                  "figures as probe_steps")
         elif args.command == "timing":
             print(f"wrote {timing(args.out, results, args.note, args.steps, args.track)}")
         else:

@@ -64,16 +64,18 @@ def _mean(values: list[float]) -> str:
 def comparisons(rows: list[dict], track: str, against: tuple[str, ...] = BASELINES) -> list[str]:
     """Plain statements, per task at the budget: every mode of the policies `against` measured against
     the policy it is compared to (`PolicySpec.compare_to`: Viper in its first mode, or an ACT variant
-    against ACT in the same mode), same training seed."""
+    against ACT in the same mode), same training seed; each says whether the two trained on one CPU
+    model (`cpu_of`), since a wall-clock budget buys different step counts on different ones."""
     out = []
     for task in TASKS:
         here = [r for r in rows if r["task"] == task and r["track"] == track and r["lr"] is None]
         for r in sorted((r for r in here if r["policy"] in against), key=lambda r: (r["seed"], against.index(r["policy"]))):
             base = POLICIES[r["policy"]].compare_to
             for mode in sorted({e["mode"] for e in r["evals"]}) if r["policy"] != base else ():
-                b = _reference(here, base, r["seed"], None if base == "viper" else mode)
-                if b is None:
+                ref = _reference(here, base, r["seed"], None if base == "viper" else mode)
+                if ref is None:
                     continue
+                b_row, b = ref
                 o = final_eval(r, mode)
                 label = "Viper" if base == "viper" else f"{base} ({mode})"
                 if overlap(b["wilson95_pct"], o["wilson95_pct"]):
@@ -81,15 +83,33 @@ def comparisons(rows: list[dict], track: str, against: tuple[str, ...] = BASELIN
                 else:
                     verdict = f"{label} better" if b["success_pct"] > o["success_pct"] else f"{label} worse"
                 out.append(f"- {task}, {track}: {label} {b['success_pct']:.0f}% vs {r['policy']} ({mode}) "
-                           f"{o['success_pct']:.0f}%: {verdict}.")
+                           f"{o['success_pct']:.0f}%: {verdict}{same_cpu_note(b_row, r)}.")
     return out
 
 
-def _reference(rows: list[dict], policy: str, seed: int, mode: str | None) -> dict | None:
-    """The final evaluation of `policy` (same seed) in `mode`, or in its first mode if None."""
+def cpu_of(row: dict) -> tuple[str | None, bool]:
+    """(CPU the row trained on, whether it was inferred): its recorded `cpu`, else `cpu_likely`
+    (a mark added to cells from before the CPU was recorded, with its evidence), else None."""
+    if row.get("cpu"):
+        return row["cpu"], False
+    return row.get("cpu_likely"), bool(row.get("cpu_likely"))
+
+
+def same_cpu_note(a: dict, b: dict) -> str:
+    """"" when both rows trained on one recorded CPU model; otherwise what is known of the two."""
+    (ca, ia), (cb, ib) = cpu_of(a), cpu_of(b)
+    if ca is None or cb is None:
+        return " (a CPU model not recorded)"
+    if ca != cb:
+        return f" (different CPUs: {ca} / {cb}{', inferred' if ia or ib else ''})"
+    return " (same CPU, inferred)" if ia or ib else ""
+
+
+def _reference(rows: list[dict], policy: str, seed: int, mode: str | None) -> tuple[dict, dict] | None:
+    """(row, final evaluation) of `policy` (same seed) in `mode`, or in its first mode if None."""
     for r in rows:
         if r["policy"] == policy and r["seed"] == seed and (e := final_eval(r, mode or r["evals"][0]["mode"])):
-            return e
+            return r, e
     return None
 
 
@@ -183,19 +203,32 @@ def speed_section(rows: list[dict], probes: list[dict]) -> list[str]:
     cells = [r for r in rows if r.get("probe_s") is not None]
     if not cells and not probes:
         return []
-    lines = ["## Machine speed", "", "Seconds per step of a fixed workload (a ResNet-18 training step on 8 frames of "
-             "96x128, `src/lerobot_policy_viper/bench/probe.py`), timed as each cell's training started (kept "
+    lines = ["## Machine speed", "", "Seconds per step of fixed workloads (a ResNet-18 training step on 8 frames of "
+             "96x128, and since the CPU was recorded one camera training step of the track's Viper and of its ACT at "
+             "batch 8, `src/lerobot_policy_viper/bench/probe.py`), timed as each cell's training started (kept "
              "beside the run, so a cell resumed in a later start keeps it; cells that finished before that was so, "
              "from TransferCube-v0/camera/act/seed0 back, took it at their last start) and by `viper-bench probe`. "
              "A wall-clock budget buys fewer steps on a slower day: a cell's s/step over its probe is what compares "
              "across days.", ""]
     if cells:
-        lines += ["| cell | probe s | train s/step | s/step over probe |", "|---|---|---|---|"]
-        lines += [f"| {r['cell']} | {r['probe_s']:.3f} | {r['s_per_step']:.2f} | {r['s_per_step'] / r['probe_s']:.1f} |"
-                  for r in cells] + [""]
+        lines += ["| cell | CPU | probe s | train s/step | s/step over probe | Viper / ACT camera step at the probe |",
+                  "|---|---|---|---|---|---|"]
+        for r in cells:
+            cpu, inferred = cpu_of(r)
+            steps = r.get("probe_steps") or {}
+            ratio = (f"{steps['viper_camera_step_s']:.2f} / {steps['act_camera_step_s']:.2f} s"
+                     if "act_camera_step_s" in steps else "-")
+            lines.append(f"| {r['cell']} | {cpu or 'not recorded'}{' (inferred)' if inferred else ''} | "
+                         f"{r['probe_s']:.3f} | {r['s_per_step']:.2f} | {r['s_per_step'] / r['probe_s']:.1f} | {ratio} |")
+        lines.append("")
     if probes:
-        lines += ["| time (UTC) | probe s | what else shared the machine |", "|---|---|---|"]
-        lines += [f"| {p['time']} | {p['probe_s']:.3f} | {p['note']} |" for p in probes] + [""]
+        lines += ["| time (UTC) | CPU | probe s | Viper / ACT camera step s | what else shared the machine |",
+                  "|---|---|---|---|---|"]
+        for p in probes:
+            steps = (f"{p['viper_camera_step_s']:.2f} / {p['act_camera_step_s']:.2f}" if "act_camera_step_s" in p
+                     else "-")
+            lines.append(f"| {p['time']} | {p.get('cpu') or 'not recorded'} | {p['probe_s']:.3f} | {steps} | {p['note']} |")
+        lines.append("")
     return lines
 
 
@@ -218,7 +251,9 @@ def configurations(rows: list[dict]) -> list[str]:
     lines += ["", "| cells | machine | commit | what else shared the machine |", "|---|---|---|---|"]
     groups = defaultdict(list)
     for r in rows:
-        groups[(r.get("machine") or "not recorded", r.get("commit") or "not recorded", r["note"])].append(r["cell"])
+        cpu, inferred = cpu_of(r)
+        where = r.get("machine") or (f"{cpu} (inferred: {r['cpu_likely_why']})" if inferred else "not recorded")
+        groups[(where, r.get("commit") or "not recorded", r["note"])].append(r["cell"])
     for (where, commit, note), cells in groups.items():
         lines.append(f"| {len(cells)}: {', '.join(cells[:3])}{', ...' if len(cells) > 3 else ''} | {where} | {commit} | {note} |")
     return lines + [""]

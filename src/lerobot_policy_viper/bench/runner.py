@@ -18,6 +18,7 @@ from pathlib import Path
 
 from ..tasks.tasks import MAX_REWARD
 from .grid import DEMOS, EVAL_EPISODES, EVAL_SEED, Cell
+from .machine import cpu_key, machine, machine_info
 from .stats import wilson
 
 BIN = Path(sys.executable).parent
@@ -75,21 +76,24 @@ class Training:
         times = self.times
         return bool(times) and (max(map(int, times)) >= self.total_steps or max(times.values()) >= self.cell.budget * 60)
 
-    def probe(self) -> float:
-        """The day's speed (`speed_probe`) as this training first started: measured and kept
-        beside the run when no checkpoint exists yet, read back when the training resumes in a
-        later start, so a cell that spans sessions records the speed its training ran at, not
-        that of the start that evaluated it. Runs from before the file existed are measured now."""
-        from .probe import speed_probe  # imports torch, which a dry run does not need
+    def probe(self) -> dict:
+        """The day's speed (`step_probe`: a ResNet-18 step and one camera training step of Viper
+        and of ACT) as this training first started: measured and kept beside the run when no
+        checkpoint exists yet, read back when the training resumes in a later start, so a cell
+        that spans sessions records the speed its training ran at, not that of the start that
+        evaluated it. A run kept from before the step probes existed reads {"resnet18_s": ...};
+        one from before the file existed is measured now."""
+        from .probe import step_probe  # imports torch, which a dry run does not need
 
         kept, resuming = self.dir / "probe_s.json", self._last_config().is_file()
         if resuming and kept.is_file():
-            return json.loads(kept.read_text())
-        probe_s = speed_probe()
+            value = json.loads(kept.read_text())
+            return value if isinstance(value, dict) else {"resnet18_s": value}
+        probes = {**step_probe(), "cpu": cpu_key(machine_info())}
         if not resuming:
             self.dir.mkdir(parents=True, exist_ok=True)
-            kept.write_text(json.dumps(probe_s))
-        return probe_s
+            kept.write_text(json.dumps(probes))
+        return probes
 
     def _last_config(self) -> Path:
         return self.dir / "train" / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
@@ -196,7 +200,8 @@ def checkpoint_curve(out: Path, cell: Cell, curves: Path, note: str, episodes: i
     mode = next(iter(cell.eval_modes))
     done = {(r["cell"], r["mode"], r["step"]) for r in read_jsonl(curves)}
     data = data_dir(out, cell.task, cell.track_spec)
-    lines, where = [], {"eval_seed": EVAL_SEED, "note": note, "machine": machine(), "commit": commit()}
+    lines, where = [], {"eval_seed": EVAL_SEED, "note": note, "machine": machine(),
+                        "cpu": cpu_key(machine_info()), "commit": commit()}
     (out / "logs").mkdir(parents=True, exist_ok=True)
     with open(out / "logs" / (cell.key.replace("/", "__") + ".log"), "ab") as log:
         for step in sorted(map(int, training.times)):
@@ -266,7 +271,7 @@ def run_cell(out: Path, cell: Cell, results: Path, note: str, lr: float | None =
     with open(out / "logs" / (cell.key.replace("/", "__") + ".log"), "ab") as log:
         data = record(out, cell, log, demos)
         training = Training(out, cell)
-        probe_s = training.probe()  # the day's speed as the training started, beside its s/step
+        probes = training.probe()  # the day's speed as the training started, beside its s/step
         training.run(data, log, lr)
         evals = evaluate(out, cell, training, data, log, episodes, eval_batch)
     times = training.times
@@ -275,20 +280,12 @@ def run_cell(out: Path, cell: Cell, results: Path, note: str, lr: float | None =
     row = {"cell": cell.key, "task": cell.task, "policy": cell.policy, "track": cell.track, "seed": cell.seed,
            "lr": cell.lr, "lr_from_search": lr, "budget_min": cell.budget, "train_steps": last, "train_s": times[str(last)],
            "s_per_step": round(times[str(last)] / last, 3),
-           "samples_per_s": round(last * config_batch(training) / times[str(last)], 2), "probe_s": probe_s,
+           "samples_per_s": round(last * config_batch(training) / times[str(last)], 2),
+           "probe_s": probes["resnet18_s"], "probe_steps": probes,
            "policy_type": config.get("type"), "evals": evals, "eval_seed": EVAL_SEED, "note": note,
-           "machine": machine(), "commit": commit()}
+           "machine": machine(), "cpu": cpu_key(machine_info()), "commit": commit()}
     append_jsonl(results, row)
     return row
-
-
-def machine() -> str:
-    import platform
-
-    import torch
-
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return f"{platform.machine()}, {os.cpu_count()} CPU cores, {gpu}"
 
 
 def commit() -> str | None:

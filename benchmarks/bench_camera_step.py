@@ -1,0 +1,91 @@
+"""Which CPU model trains the camera track how fast: the camera track's Viper and ACT training steps
+through the benchmark's own lerobot-train command lines (`viper-bench`'s flags, its two loader
+workers), beside the speed probe, on the CPU model of the day.
+
+    .venv/bin/python benchmarks/bench_camera_step.py --data outputs/bench/data/TransferCube-v0_cam96x128 \\
+        [--steps 30] [--policies viper act] [--note "nothing else running"]
+
+The camera cells of `viper-bench` and `benchmarks/camera_curve.py` ran the same presets at very
+different seconds per step on different days; this measures one day's figures so that the days can
+be told apart by CPU model (`bench.machine`). One line per run is appended to
+`benchmarks/results/camera_step/results.jsonl`: per policy the mean of LeRobot's logged
+`updt_s + data_s` over the log windows after the first, the command's wall-clock, and the probes
+(`bench.probe.step_probe`) taken just before. Needs a recorded 96x128 camera dataset
+(`viper-record --task TransferCube-v0 --episodes 10 --image-size 96x128`).
+"""
+
+import argparse
+import datetime
+import json
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from lerobot_policy_viper.bench.grid import COMMON, POLICIES
+from lerobot_policy_viper.bench.machine import cpu_key, machine, machine_info
+from lerobot_policy_viper.bench.probe import step_probe
+from lerobot_policy_viper.bench.runner import append_jsonl, commit, env_vars
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+METERS = re.compile(rb"updt_s:([0-9.]+) data_s:([0-9.]+)")
+OUT = ROOT / "benchmarks" / "results" / "camera_step" / "results.jsonl"
+
+
+def train_steps(policy: str, data: Path, steps: int, log_freq: int) -> dict:
+    """`steps` training steps of `policy`'s camera-track command line; its mean step time."""
+    flags = [f for f in (*POLICIES[policy].flags["camera"], *COMMON) if not f.startswith("--log_freq")]
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [str(BIN / "lerobot-train"), *flags, f"--dataset.root={data}", "--dataset.repo_id=local/viper_aloha",
+               f"--output_dir={Path(tmp) / 'train'}", f"--steps={steps}", f"--log_freq={log_freq}",
+               "--save_checkpoint=false"]
+        start = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, env=env_vars())
+        wall = time.perf_counter() - start
+    if proc.returncode:
+        sys.exit(f"lerobot-train ({policy}) failed with exit code {proc.returncode}:\n{proc.stderr.decode()[-3000:]}")
+    meters = [(float(u), float(d)) for u, d in METERS.findall(proc.stdout + proc.stderr)][1:]  # first: warm-up
+    if not meters:
+        sys.exit(f"no updt_s/data_s lines after the first window in {policy}'s output: raise --steps")
+    return {"step_s": round(statistics.mean(u + d for u, d in meters), 3),
+            "data_s": round(statistics.mean(d for _, d in meters), 4), "windows": len(meters), "wall_s": round(wall, 1),
+            "command": " ".join(cmd).replace(str(ROOT) + "/", "").replace(tmp, "<tmp>")}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, required=True, help="a recorded 96x128 camera dataset (LeRobotDataset root)")
+    ap.add_argument("--steps", type=int, default=30, help="training steps per policy")
+    ap.add_argument("--log-freq", type=int, default=5, help="LeRobot's log window (steps); the first is dropped")
+    ap.add_argument("--policies", nargs="+", default=["viper", "act"], choices=[p for p in POLICIES
+                                                                              if "camera" in POLICIES[p].flags])
+    ap.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
+    ap.add_argument("--out", type=Path, default=OUT)
+    args = ap.parse_args()
+    if not (args.data / "meta" / "info.json").is_file():
+        sys.exit(f"--data {args.data}: not a LeRobotDataset root (no meta/info.json)")
+    if args.steps < 2 * args.log_freq:
+        sys.exit(f"--steps {args.steps} must be at least twice --log-freq {args.log_freq} (the first window is dropped)")
+    probes = step_probe()
+    print("probe", probes, flush=True)
+    policies = {}
+    for policy in args.policies:
+        policies[policy] = train_steps(policy, args.data.resolve(), args.steps, args.log_freq)
+        print(policy, {k: v for k, v in policies[policy].items() if k != "command"}, flush=True)
+    line = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "machine": machine(),
+            "cpu": cpu_key(machine_info()), "commit": commit(), "note": args.note, "probes": probes,
+            "data": str(args.data), "steps": args.steps, "policies": policies,
+            "command": "benchmarks/bench_camera_step.py " + " ".join(sys.argv[1:])}
+    if {"viper", "act"} <= set(policies):
+        line["viper_over_act"] = round(policies["viper"]["step_s"] / policies["act"]["step_s"], 2)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    append_jsonl(args.out, line)
+    print(json.dumps({k: line[k] for k in ("cpu", "probes", "viper_over_act") if k in line}))
+
+
+if __name__ == "__main__":
+    main()

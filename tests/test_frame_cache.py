@@ -1,0 +1,131 @@
+"""The frame cache returns exactly what LeRobot 0.6.1's video decoder returns, decodes each
+episode once, and rebuilds what a changed dataset invalidates."""
+
+import os
+import pickle
+
+import pytest
+import torch
+from lerobot.datasets.dataset_reader import DatasetReader
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from test_window_cache import assert_same, viper_windows
+
+from lerobot_policy_viper import frame_cache
+from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
+
+
+def _items(root, delta, episodes=None):
+    ds = LeRobotDataset(repo_id="local/synthetic", root=root, delta_timestamps=delta, episodes=episodes)
+    return ds, [ds[i] for i in range(len(ds))]
+
+
+@pytest.fixture
+def video_dataset(tmp_path):
+    meta = make_synthetic_dataset(tmp_path / "ds", n_episodes=3, length=25, image_size=(32, 48), use_videos=True).meta
+    return tmp_path / "ds", viper_windows(meta)
+
+
+@pytest.fixture
+def decoding_counted(monkeypatch):
+    """The number of episodes the cache decodes (through LeRobot's decoder, as before)."""
+    calls = []
+    decode = frame_cache.decode_episode
+    monkeypatch.setattr(frame_cache, "decode_episode", lambda *a: calls.append(a[1:]) or decode(*a))
+    return calls
+
+
+def _lerobots(root, delta, episodes=None):
+    frame_cache.uninstall()
+    try:
+        assert not getattr(DatasetReader._query_videos, "_viper_frame_cache", False)
+        return _items(root, delta, episodes)[1]
+    finally:
+        frame_cache.install()
+
+
+@pytest.mark.parametrize("episodes", [None, [2, 0]])
+def test_frames_identical_to_lerobots_decoder(video_dataset, episodes):
+    root, delta = video_dataset
+    assert getattr(DatasetReader._query_videos, "_viper_frame_cache", False), "not installed by the plugin"
+    ds, cached = _items(root, delta, episodes)
+    assert cached[0][TOP_CAMERA].dtype == torch.float32 and cached[0][TOP_CAMERA].shape == (len(delta[TOP_CAMERA]), 3, 32, 48)
+    assert_same(cached, _lerobots(root, delta, episodes))
+    files = sorted((root / frame_cache.FOLDER / TOP_CAMERA).glob("*.u8"))
+    assert len(files) == (3 if episodes is None else 2)
+
+
+def test_uint8_frames_identical_too(video_dataset):
+    root, delta = video_dataset
+    ds = LeRobotDataset(repo_id="local/synthetic", root=root, delta_timestamps=delta, return_uint8=True)
+    cached = [ds[i][TOP_CAMERA] for i in (0, 30, 74)]
+    frame_cache.uninstall()
+    try:
+        ref = LeRobotDataset(repo_id="local/synthetic", root=root, delta_timestamps=delta, return_uint8=True)
+        assert all(torch.equal(a, ref[i][TOP_CAMERA]) for a, i in zip(cached, (0, 30, 74), strict=True))
+    finally:
+        frame_cache.install()
+    assert cached[0].dtype == torch.uint8
+
+
+def test_each_episode_is_decoded_once_across_readers_and_processes(video_dataset, decoding_counted):
+    root, delta = video_dataset
+    _items(root, delta)
+    assert sorted(decoding_counted) == [(TOP_CAMERA, 0), (TOP_CAMERA, 1), (TOP_CAMERA, 2)]
+    ds, _ = _items(root, delta)  # a new reader (another process would do the same) finds the files
+    pickle.loads(pickle.dumps(ds))[10]  # a DataLoader worker's copy: no open files travel, none rebuilt
+    assert len(decoding_counted) == 3
+
+
+def test_a_changed_video_is_decoded_again_and_its_stale_file_removed(video_dataset, decoding_counted):
+    root, delta = video_dataset
+    ds, _ = _items(root, delta)
+    video = root / ds.meta.get_video_file_path(1, TOP_CAMERA)
+    folder = root / frame_cache.FOLDER / TOP_CAMERA
+    before = set(folder.glob("*.u8"))
+    stat = video.stat()
+    os.utime(video, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # the dataset was rewritten
+    n = len(decoding_counted)
+    _, again = _items(root, delta)
+    assert len(decoding_counted) > n
+    after = set(folder.glob("*.u8"))
+    assert len(after) == 3 and after != before  # new files, the stale ones gone
+    assert_same(again, _lerobots(root, delta))
+
+
+def test_a_failed_decode_leaves_no_file(video_dataset, monkeypatch):
+    root, delta = video_dataset
+
+    def broken(*args):
+        raise RuntimeError("decoder crashed")
+
+    monkeypatch.setattr(frame_cache, "decode_episode", broken)
+    ds = LeRobotDataset(repo_id="local/synthetic", root=root, delta_timestamps=delta)
+    with pytest.raises(RuntimeError, match="decoder crashed"):
+        ds[0]
+    assert not list((root / frame_cache.FOLDER).rglob("*.u8*"))
+
+
+def test_a_truncated_file_is_rebuilt(video_dataset, decoding_counted):
+    root, delta = video_dataset
+    _items(root, delta)
+    (path,) = (root / frame_cache.FOLDER / TOP_CAMERA).glob("episode_000000.*.u8")
+    path.write_bytes(path.read_bytes()[:100])
+    n = len(decoding_counted)
+    _, again = _items(root, delta)
+    assert len(decoding_counted) == n + 1
+    assert_same(again, _lerobots(root, delta))
+
+
+def test_cache_folder_override_and_switch(video_dataset, monkeypatch, tmp_path):
+    root, delta = video_dataset
+    monkeypatch.setenv(frame_cache.ENV_DIR, str(tmp_path / "elsewhere"))
+    _items(root, delta, episodes=[0])
+    assert list((tmp_path / "elsewhere").rglob("*.u8")) and not (root / frame_cache.FOLDER).exists()
+    frame_cache.uninstall()
+    try:
+        monkeypatch.setenv(frame_cache.ENV_SWITCH, "0")
+        assert not frame_cache.install("0.6.1")
+        monkeypatch.delenv(frame_cache.ENV_SWITCH)
+        assert not frame_cache.install("0.7.0") and frame_cache.needs_patch("0.6.1")
+    finally:
+        assert frame_cache.install()

@@ -1,6 +1,7 @@
 # One entry point for setup, tests and benchmarks. Setup finds a Python >= 3.12 by
 # itself (scripts/find_python.sh: PATH first, then pyenv) and installs the package
-# editable, with its test extra, into .venv inside the project.
+# editable, with its test extra, into .venv inside the project, after FFmpeg's shared libraries for
+# torchcodec where the system's package manager can install them (scripts/install_ffmpeg.sh).
 VENV := .venv
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
@@ -10,6 +11,7 @@ export TOKENIZERS_PARALLELISM ?= false
 .PHONY: setup demo test bench clean-venv
 
 $(VENV)/.installed: pyproject.toml
+	@scripts/install_ffmpeg.sh
 	@test -x $(PY) || { py=$$(scripts/find_python.sh) && echo "creating $(VENV) with $$py" && $$py -m venv $(VENV); }
 	$(PY) -m pip install -e ".[test]"
 	@touch $@

@@ -1,14 +1,25 @@
-"""Dataloader samples/s for Viper's data windows, with and without the LeRobot 0.6.1 compat module.
+"""What one Viper camera sample costs the data loader, per decoding path, in one run.
 
-Without it LeRobot 0.6.1 gives every camera the dense proprio window (-49..+50: 100 decoded frames
-per sample); with it the camera gets only the 10 frames Viper uses. The dataset is a synthetic
-one recorded like real demonstrations (video storage, 480x640 unless told otherwise). Usage:
+Paths (`--paths`): "as_is" (LeRobot 0.6.1 without the plugin's compat module: every camera gets
+the dense proprio window, 100 decoded frames per sample, PyAV), "pyav" and "torchcodec" (the 10
+frames Viper uses, decoded by LeRobot with that backend; torchcodec needs system FFmpeg
+libraries and is reported as unavailable where it cannot load), "frame_cache_cold" (the plugin's
+frame cache from an empty folder: every episode decoded once on first use, included in the
+time) and "frame_cache" (the same files, warm). Window cache on throughout, its columns built
+before the clock starts; one DataLoader process (`--num-workers 0`), random samples with a fixed
+seed, uint8 frames.
 
-    .venv/bin/python benchmarks/bench_dataloader.py [--samples 16] [--height 480 --width 640]
+    .venv/bin/python benchmarks/bench_dataloader.py [--data <recorded dataset>] [--samples 64] \\
+        [--paths as_is pyav torchcodec frame_cache_cold frame_cache] [--note "..."] [--out F]
+
+Without `--data`, a synthetic dataset (video, `--height` x `--width`, 2 episodes of 200 frames) is
+made in a temporary folder. Results: one JSON with the command, commit, machine and note.
 """
 
 import argparse
 import json
+import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -18,53 +29,96 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_policy_viper import compat_lerobot
+from lerobot_policy_viper import compat_lerobot, frame_cache, window_cache
+from lerobot_policy_viper.bench.machine import machine
+from lerobot_policy_viper.bench.runner import commit
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
 
+ROOT = Path(__file__).resolve().parents[1]
+PATHS = ("as_is", "pyav", "torchcodec", "frame_cache_cold", "frame_cache")
 
-def samples_per_second(root, repo_id, delta, n_samples, num_workers):
-    ds = LeRobotDataset(repo_id=repo_id, root=root, delta_timestamps=delta, return_uint8=True)
+
+def torchcodec_loads() -> bool:
+    from lerobot.utils.import_utils import is_package_available
+
+    try:
+        import torchcodec.decoders  # noqa: F401  (loads the FFmpeg-backed core)
+    except Exception:  # noqa: BLE001  (any load failure: no system FFmpeg, ABI mismatch)
+        return False
+    return is_package_available("torchcodec")
+
+
+def samples_per_second(root, delta, n_samples: int, num_workers: int, backend: str) -> tuple[float, float]:
+    ds = LeRobotDataset(repo_id="local/bench", root=root, delta_timestamps=delta, return_uint8=True,
+                        video_backend=backend)
+    for key in ds.meta.features:  # the window cache's columns, built once per dataset, are not what is timed
+        window_cache.columns_of(ds.reader).column(key)
     sampler = torch.utils.data.RandomSampler(ds, num_samples=n_samples, generator=torch.Generator().manual_seed(0))
     loader = torch.utils.data.DataLoader(ds, batch_size=1, sampler=sampler, num_workers=num_workers)
     start = time.perf_counter()
     frames = 0
     for batch in loader:
         frames += batch[TOP_CAMERA].shape[1]
-    elapsed = time.perf_counter() - start
-    return n_samples / elapsed, frames / n_samples
+    return n_samples / (time.perf_counter() - start), frames / n_samples
+
+
+def measure(path: str, root: Path, cfg: ViperConfig, meta, args) -> dict:
+    if path == "torchcodec" and not torchcodec_loads():
+        return {"unavailable": "torchcodec cannot load here (no system FFmpeg libraries it was built for)"}
+    resolver = compat_lerobot.lerobot_resolver() if path == "as_is" else compat_lerobot.resolve_delta_timestamps
+    use_cache = path.startswith("frame_cache")
+    if path == "frame_cache_cold":
+        shutil.rmtree(frame_cache.cache_dir_for(root), ignore_errors=True)
+    (frame_cache.install if use_cache else frame_cache.uninstall)()
+    try:
+        rate, frames = samples_per_second(root, resolver(cfg, meta), args.samples, args.num_workers,
+                                          "torchcodec" if path == "torchcodec" else "pyav")
+    finally:
+        frame_cache.install()
+    return {"samples_per_s": round(rate, 2), "ms_per_sample": round(1000 / rate, 2), "camera_frames_per_sample": frames}
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--samples", type=int, default=16)
+    ap.add_argument("--data", type=Path, default=None, help="a recorded camera dataset (default: a synthetic one)")
+    ap.add_argument("--samples", type=int, default=200)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--width", type=int, default=640)
-    ap.add_argument("--storage", choices=["video", "image"], default="video")
     ap.add_argument("--num-workers", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/dataloader.json"))
+    ap.add_argument("--paths", nargs="+", default=list(PATHS), choices=PATHS)
+    ap.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "dataloader" / "decoding.json")
     args = ap.parse_args()
+    if args.data is not None and not (args.data / "meta" / "info.json").is_file():
+        sys.exit(f"--data {args.data}: not a LeRobotDataset root (no meta/info.json)")
 
     with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp) / "ds"
-        meta = make_synthetic_dataset(root, repo_id="local/bench", n_episodes=2, length=200,
-                                      image_size=(args.height, args.width),
-                                      use_videos=args.storage == "video").meta
+        if args.data is None:
+            root = Path(tmp) / "ds"
+            meta = make_synthetic_dataset(root, repo_id="local/bench", n_episodes=2, length=200,
+                                          image_size=(args.height, args.width), use_videos=True).meta
+        else:
+            # A copy, so that the cold frame cache starts from nothing and the dataset stays untouched.
+            root = Path(tmp) / "ds"
+            shutil.copytree(args.data, root, ignore=shutil.ignore_patterns(frame_cache.FOLDER))
+            meta = LeRobotDataset(repo_id="local/bench", root=root).meta
+        if TOP_CAMERA not in meta.video_keys:
+            sys.exit(f"{args.data}: no video camera {TOP_CAMERA} (keys: {meta.video_keys})")
+        h, w, _ = meta.features[TOP_CAMERA]["shape"]
         cfg = ViperConfig(
             input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (14,)),
-                            TOP_CAMERA: PolicyFeature(FeatureType.VISUAL, (3, args.height, args.width))},
+                            TOP_CAMERA: PolicyFeature(FeatureType.VISUAL, (3, h, w))},
             output_features={ACTION: PolicyFeature(FeatureType.ACTION, (14,))}, device="cpu")
-        result = {"image": [args.height, args.width], "storage": args.storage, "samples": args.samples,
-                  "num_workers": args.num_workers}
-        for name, resolver in (("with_compat", compat_lerobot.resolve_delta_timestamps),
-                               ("lerobot_0.6.1_as_is", compat_lerobot.lerobot_resolver())):
-            rate, frames = samples_per_second(root, "local/bench", resolver(cfg, meta), args.samples, args.num_workers)
-            result[name] = {"samples_per_s": round(rate, 2), "camera_frames_per_sample": frames}
-            print(name, result[name], flush=True)
-        result["speedup"] = round(result["with_compat"]["samples_per_s"] / result["lerobot_0.6.1_as_is"]["samples_per_s"], 1)
-    print(json.dumps(result))
+        result = {"command": "benchmarks/bench_dataloader.py " + " ".join(sys.argv[1:]), "machine": machine(),
+                  "commit": commit(), "note": args.note, "image": [h, w], "episodes": meta.total_episodes,
+                  "frames": meta.total_frames, "samples": args.samples, "num_workers": args.num_workers, "paths": {}}
+        for path in args.paths:
+            result["paths"][path] = measure(path, root, cfg, meta, args)
+            print(path, result["paths"][path], flush=True)
+    print(json.dumps(result["paths"]))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
 
 
 if __name__ == "__main__":

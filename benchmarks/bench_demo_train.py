@@ -1,11 +1,11 @@
 """What data loading costs the demo's training (`make demo`: configs/viper_cpu_state.json, the real
-lerobot-train): the plugin's window cache against LeRobot 0.6.1's own reader
-(`LEROBOT_POLICY_VIPER_WINDOW_CACHE=0`), each with no loader workers and with the preset's own
-number, run after one another in one invocation, the order alternating between repeats, so that
+lerobot-train, or any `--config`): the plugin's window and frame caches against LeRobot 0.6.1's
+own reader and decoder (`LEROBOT_POLICY_VIPER_WINDOW_CACHE=0`, `LEROBOT_POLICY_VIPER_FRAME_CACHE=0`),
+each with no loader workers and with two, run after one another in one invocation, the order alternating between repeats, so that
 they compare as ratios on the same machine state.
 
     .venv/bin/python benchmarks/bench_demo_train.py --data outputs/demo/data/TransferCube-v0 \\
-        [--steps 150] [--repeats 1] [--workers 0 2] [--note "nothing else running"]
+        [--config configs/viper_cpu_state.json] [--steps 150] [--repeats 1] [--workers 0 2] [--note "..."] [--out F]
 
 Per run: LeRobot's own per-step meters from its log lines (`updt_s`: forward, backward and optimizer;
 `data_s`: waiting for the next batch), averaged over the logged windows after the first, and the
@@ -13,7 +13,8 @@ wall-clock of the whole command (start-up included). LeRobot's `data_s` hides wh
 cost, because they run beside the training step on the same cores and slow it instead: so the
 data share of a step at W workers is measured as 1 - updt_s(0 workers) / step_s(W), the part of a
 step that a step without any concurrent loading would not spend (`data_share_pct`). Needs a
-recorded state dataset (`make demo` or `viper-record --task TransferCube-v0 --episodes 50`).
+recorded dataset of the config's inputs (`make demo`, or `viper-record --task TransferCube-v0
+--episodes 50 [--image-size 96x128]`).
 """
 
 import argparse
@@ -33,12 +34,14 @@ CONFIG = ROOT / "configs" / "viper_cpu_state.json"
 METERS = re.compile(rb"updt_s:([0-9.]+) data_s:([0-9.]+)")
 
 
-def train(data: Path, steps: int, cache: bool, workers: int, log_freq: int = 25) -> dict:
-    """One lerobot-train run of the demo's config with `workers` loader workers; its meters and
-    wall-clock."""
-    env = {**os.environ, "LEROBOT_POLICY_VIPER_WINDOW_CACHE": "1" if cache else "0", "HF_HUB_OFFLINE": "1"}
+def train(config: Path, data: Path, steps: int, cache: bool, workers: int, log_freq: int = 25) -> dict:
+    """One lerobot-train run of `config` with `workers` loader workers, the plugin's window and
+    frame caches on or off; its meters and wall-clock."""
+    switch = "1" if cache else "0"
+    env = {**os.environ, "LEROBOT_POLICY_VIPER_WINDOW_CACHE": switch, "LEROBOT_POLICY_VIPER_FRAME_CACHE": switch,
+           "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [str(BIN / "lerobot-train"), f"--config_path={CONFIG}", f"--dataset.root={data}",
+        cmd = [str(BIN / "lerobot-train"), f"--config_path={config}", f"--dataset.root={data}",
                f"--output_dir={Path(tmp) / 'train'}", "--policy.device=cpu", f"--steps={steps}",
                f"--log_freq={log_freq}", f"--save_freq={steps}", "--save_checkpoint=false", f"--num_workers={workers}"]
         start = time.perf_counter()
@@ -73,14 +76,14 @@ def summarise(runs: list[dict]) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", type=Path, required=True, help="a recorded state dataset (LeRobotDataset root)")
+    ap.add_argument("--data", type=Path, required=True, help="a recorded dataset (LeRobotDataset root)")
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--repeats", type=int, default=1, help="rounds of runs (order alternates)")
-    ap.add_argument("--workers", type=int, nargs="+", default=[0, json.loads(CONFIG.read_text())["num_workers"]],
-                    help="loader worker counts to run (default: 0 and the preset's)")
+    ap.add_argument("--config", type=Path, default=CONFIG, help="a lerobot-train config (default: the demo's)")
+    ap.add_argument("--workers", type=int, nargs="+", default=[0, 2], help="loader worker counts to run")
     ap.add_argument("--no-reader", action="store_true", help="skip LeRobot's own reader (the cache only)")
     ap.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "demo_train_window_cache.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "demo_train" / "data_share.json")
     args = ap.parse_args()
     if not (args.data / "meta" / "info.json").is_file():
         sys.exit(f"--data {args.data}: not a LeRobotDataset root (no meta/info.json)")
@@ -93,11 +96,12 @@ def main() -> None:
     runs = []
     for i in range(args.repeats):
         for cache, workers in (configs if i % 2 == 0 else configs[::-1]):
-            runs.append(train(args.data, args.steps, cache, workers))
+            runs.append(train(args.config.resolve(), args.data, args.steps, cache, workers))
             print(runs[-1], flush=True)
     summary = {"command": "benchmarks/bench_demo_train.py " + " ".join(sys.argv[1:]).replace(str(ROOT) + "/", ""),
-               "config": str(CONFIG.relative_to(ROOT)), "note": args.note, "machine": machine(), "commit": commit(),
+               "config": str(args.config.resolve().relative_to(ROOT)), "note": args.note, "machine": machine(), "commit": commit(),
                "summary": summarise(runs), "runs": runs}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(summary, indent=1) + "\n")
     print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=1))
 

@@ -77,7 +77,8 @@ def record(args) -> tuple[Path, float]:
         print(f"reusing demonstrations in {data}")
         return data, 0.0
     cmd = [str(BIN / "viper-record"), "--task", args.task, "--episodes", str(args.episodes), "--root", str(data),
-           "--image-size", args.image_size, "--seed", str(args.seed), "--overwrite"]
+           "--image-size", args.image_size, "--seed", str(args.seed), "--overwrite",
+           "--workers", str(min(2, os.cpu_count() or 1))]  # the same dataset with any number of workers (tested)
     wall = run(cmd, args.out / "logs" / "record.log")
     stamp.write_text(json.dumps(settings))
     return data, wall

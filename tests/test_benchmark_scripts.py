@@ -80,3 +80,34 @@ def test_gpu_paper_preset_exits_clearly_without_a_card(tmp_path):
     proc = subprocess.run([sys.executable, str(script), "--out", str(out), "--config", "viper_cpu_state.json"],
                           capture_output=True, text=True, cwd=ROOT, timeout=300, env=env)
     assert proc.returncode == 2 and "viper_cpu_state.json" in proc.stderr
+
+
+def test_bench_demo_train_measures_the_data_share_against_the_uncontended_update():
+    """LeRobot's data_s cannot see workers that slow the step beside it: the share is the part of
+    a step with workers that the same cache's update without workers does not spend."""
+    summarise = load("bench_demo_train").summarise
+    runs = [{"window_cache": True, "num_workers": 0, "updt_s": 1.5, "data_s": 0.03, "step_s": 1.53, "wall_s": 100},
+            {"window_cache": True, "num_workers": 2, "updt_s": 1.64, "data_s": 0.01, "step_s": 1.65, "wall_s": 110},
+            {"window_cache": False, "num_workers": 2, "updt_s": 2.2, "data_s": 0.01, "step_s": 2.21, "wall_s": 150}]
+    rows = summarise(runs)
+    assert rows["cache/workers0"]["data_share_pct"] == round(100 * (1 - 1.5 / 1.53), 1)
+    assert rows["cache/workers2"]["data_share_pct"] == round(100 * (1 - 1.5 / 1.65), 1) == 9.1
+    assert "data_share_pct" not in rows["lerobot_reader/workers2"]  # no run without workers to measure against
+
+
+@pytest.mark.parametrize("script, args, message", [
+    ("bench_demo_train", ["--data", "nowhere"], "not a LeRobotDataset root"),
+    ("bench_camera_step", ["--data", "nowhere"], "not a LeRobotDataset root"),
+])
+def test_benchmark_scripts_refuse_a_folder_that_is_no_dataset(tmp_path, script, args, message):
+    proc = subprocess.run([sys.executable, ROOT / "benchmarks" / f"{script}.py", *args, "--out", str(tmp_path / "o.json")],
+                          capture_output=True, text=True, env=SUBPROCESS_ENV, cwd=tmp_path, timeout=300)
+    assert proc.returncode != 0 and message in proc.stderr and not (tmp_path / "o.json").exists()
+
+
+def test_bench_camera_step_needs_windows_after_the_first(tiny_dataset_root, tmp_path):
+    proc = subprocess.run([sys.executable, ROOT / "benchmarks" / "bench_camera_step.py", "--data", str(tiny_dataset_root),
+                           "--steps", "5", "--log-freq", "5", "--out", str(tmp_path / "o.jsonl")],
+                          capture_output=True, text=True, env=SUBPROCESS_ENV, timeout=300)
+    assert proc.returncode != 0 and "--steps 5 must be at least twice --log-freq 5" in proc.stderr
+    assert not (tmp_path / "o.jsonl").exists()

@@ -3,6 +3,7 @@ episode once, and rebuilds what a changed dataset invalidates."""
 
 import os
 import pickle
+from pathlib import Path
 
 import pytest
 import torch
@@ -129,3 +130,13 @@ def test_cache_folder_override_and_switch(video_dataset, monkeypatch, tmp_path):
         assert not frame_cache.install("0.7.0") and frame_cache.needs_patch("0.6.1")
     finally:
         assert frame_cache.install()
+
+
+def test_a_read_only_dataset_caches_under_the_users_cache_folder(video_dataset, monkeypatch, tmp_path):
+    root, delta = video_dataset
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    monkeypatch.setattr(frame_cache.os, "access", lambda path, mode: Path(path) != root)
+    _, cached = _items(root, delta, episodes=[1])
+    assert list((tmp_path / "xdg" / "lerobot_policy_viper" / "frames").rglob("*.u8"))
+    assert not (root / frame_cache.FOLDER).exists()
+    assert_same(cached, _lerobots(root, delta, [1]))

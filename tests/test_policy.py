@@ -305,6 +305,33 @@ def test_ema_target_encoder_moves_slowly_and_alone():
     assert make_policy().model.target_backbone is None  # "online": the paper's targets
 
 
+@pytest.mark.parametrize("mode, updates", [("batch", 2), ("running", 1)])
+def test_image_target_batch_norm_running_normalises_targets_with_the_running_statistics(mode, updates):
+    """"running": the target frames pass in eval mode (running statistics, left unchanged), so a
+    training step updates BatchNorm's statistics once, from the history frames; "batch" (the
+    default) normalises targets with their own statistics and updates them a second time."""
+    policy = make_policy(image_target_batch_norm=mode)
+    policy.train()
+    bn = policy.model.backbone.body.bn1
+    assert isinstance(bn, torch.nn.BatchNorm2d)
+    batch = random_training_batch(policy.config)
+    before = bn.num_batches_tracked.item()
+    policy.forward(batch)
+    assert bn.num_batches_tracked.item() - before == updates
+    assert policy.model.training and all(m.training for m in policy.model.backbone.modules())  # modes restored
+    if mode == "running":
+        frames = [batch[k][:, -len(policy.config.image_target_steps):] for k in policy.config.image_features]
+        real = torch.ones(frames[0].shape[:2], dtype=torch.bool)
+        running = {k: v.clone() for k, v in policy.model.backbone.state_dict().items()}
+        targets = policy._image_targets(frames, real)
+        assert all(torch.equal(v, policy.model.backbone.state_dict()[k]) for k, v in running.items())
+        policy.model.backbone.eval()
+        with torch.no_grad():
+            expected = policy.model.camera_features(frames)
+        expected = torch.nn.functional.layer_norm(expected, expected.shape[-1:])
+        torch.testing.assert_close(targets, expected)
+
+
 # ------------------------------------------------------------------------------ ablations (Table II)
 def test_ablation_actions_only_drops_state_and_image_predictions():
     policy = make_policy(predict_states=False)
@@ -437,6 +464,7 @@ def test_nan_in_state_names_the_key():
         ({"action_loss_weight": 0.0}, "action_loss_weight"),
         ({"scheduler": "linear"}, "linear"),
         ({"image_target_encoder": "momentum"}, "image_target_encoder.*momentum"),
+        ({"image_target_batch_norm": "eval"}, "image_target_batch_norm.*'eval'"),
         ({"target_ema_decay": 1.0}, "target_ema_decay.*1.0"),
         ({"temporal_ensemble_coeff": 0.01, "n_action_steps": 2}, "temporal"),
         ({"state_segments": (6, 1, 6)}, r"\(6, 1, 6\).*13.*14"),

@@ -21,6 +21,7 @@ RESNET_BACKBONES = ("resnet18", "resnet34", "resnet50")
 SCHEDULERS = ("none", "constant_with_warmup", "cosine_annealing_with_warmup")
 BACKBONE_NORMS = ("frozen_batch_norm", "batch_norm", "group_norm")
 IMAGE_TARGET_ENCODERS = ("online", "ema")
+IMAGE_TARGET_BATCH_NORMS = ("batch", "running")
 PRETRAINED_BACKBONE_LR = 1e-5  # the paper's (and ACT's) learning rate for a pretrained backbone
 ALOHA_STATE_SEGMENTS = (6, 1, 6, 1)  # left arm, left gripper, right arm, right gripper
 
@@ -112,6 +113,13 @@ class ViperConfig(PreTrainedConfig):
             average of it, updated after every optimizer step, as in BYOL/DINO: the targets drift
             slowly, so the backbone cannot chase its own targets; a deviation from the paper).
         target_ema_decay: decay of the "ema" target encoder (0.99: a time constant of ~100 steps).
+        image_target_batch_norm: how a trained BatchNorm backbone (`backbone_norm="batch_norm"`)
+            normalises the target frames of eq. 5: "batch" (default, as before: a train-mode pass
+            over the target frames alone, normalised with their own batch statistics, which also
+            updates the running statistics a second time per step) or "running" (an eval-mode
+            pass: the running statistics of the history frames' pass, which alone updates them,
+            as the policy normalises every frame at inference). A deviation to ablate, never a
+            silent default; no effect on FrozenBatchNorm2d or GroupNorm backbones.
         predict_states: predict future proprio states and image features besides the actions
             (False is Table II's "actions only" ablation).
         state_loss_weight: w1, L1 on future proprio states (release: 0.05).
@@ -178,6 +186,7 @@ class ViperConfig(PreTrainedConfig):
     action_loss_weight: float = 1.0
     normalize_image_targets: bool = True
     image_target_encoder: str = "online"
+    image_target_batch_norm: str = "batch"
     target_ema_decay: float = 0.99
 
     # Inference.
@@ -272,6 +281,9 @@ class ViperConfig(PreTrainedConfig):
                 "`n_action_steps` must be 1 with temporal ensembling (the policy is queried every step), "
                 f"got {self.n_action_steps}."
             )
+        if self.image_target_batch_norm not in IMAGE_TARGET_BATCH_NORMS:
+            raise ValueError(f"`image_target_batch_norm` must be one of {IMAGE_TARGET_BATCH_NORMS}, "
+                             f"got {self.image_target_batch_norm!r}.")
         if self.image_target_encoder not in IMAGE_TARGET_ENCODERS:
             raise ValueError(
                 f"`image_target_encoder` must be one of {IMAGE_TARGET_ENCODERS}, got {self.image_target_encoder!r}."

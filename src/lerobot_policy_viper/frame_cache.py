@@ -13,7 +13,8 @@ memory-mapped file instead of decoded. Values equal LeRobot's decoder output bit
 in [0, 1] as uint8 / 255, the decoder's own conversion; `tests/test_frame_cache.py` compares
 whole datasets).
 
-Files live in `<dataset root>/.viper_frame_cache/` (or `LEROBOT_POLICY_VIPER_FRAME_CACHE_DIR`),
+Files live in `<dataset root>/.viper_frame_cache/` (or `LEROBOT_POLICY_VIPER_FRAME_CACHE_DIR`, or
+the user's cache folder where the dataset is read-only),
 named by a fingerprint of what they were decoded from (video file size and mtime, the episode's
 span in it, the frame size, the backend): a changed dataset gets new files, and the old ones of
 that camera and episode are removed. A file is written under a temporary name and renamed, so
@@ -44,13 +45,22 @@ _MARK = "_viper_frame_cache"
 
 
 def cache_dir(reader) -> Path:
-    """Where the reader's frame files live: `LEROBOT_POLICY_VIPER_FRAME_CACHE_DIR`/<dataset> if
-    set, else beside the dataset."""
+    return cache_dir_for(reader.root)
+
+
+def cache_dir_for(root: str | Path) -> Path:
+    """Where the frame files of the dataset at `root` live: `LEROBOT_POLICY_VIPER_FRAME_CACHE_DIR`/
+    <dataset> if set; else beside the dataset, or under ~/.cache/lerobot_policy_viper/frames/<dataset>
+    where the dataset's folder is read-only (a hub cache, a shared mount)."""
+    root = Path(root)
+    name = hashlib.sha1(str(root.resolve()).encode()).hexdigest()[:12]
     override = os.environ.get(ENV_DIR)
     if override:
-        name = hashlib.sha1(str(Path(reader.root).resolve()).encode()).hexdigest()[:12]
         return Path(override) / name
-    return Path(reader.root) / FOLDER
+    if os.access(root, os.W_OK):
+        return root / FOLDER
+    home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return home / "lerobot_policy_viper" / "frames" / name
 
 
 def _fingerprint(reader, key: str, ep_idx: int) -> tuple[str, dict]:

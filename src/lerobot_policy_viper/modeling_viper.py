@@ -95,6 +95,20 @@ def sdpa_attention():
         torch.backends.mha.set_fastpath_enabled(enabled)
 
 
+@contextlib.contextmanager
+def running_batch_norm(module: nn.Module, enabled: bool = True):
+    """Inside: the BatchNorm layers of `module` in eval mode (normalise with their running
+    statistics, leave them unchanged); their modes are restored on exit."""
+    layers = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.training] if enabled else []
+    for m in layers:
+        m.eval()
+    try:
+        yield
+    finally:
+        for m in layers:
+            m.train()
+
+
 def group_norm(channels: int) -> nn.GroupNorm:
     """GroupNorm with 16 channels per group (LeRobot's Diffusion Policy's replacement for BN)."""
     return nn.GroupNorm(num_groups=max(1, channels // 16), num_channels=channels)
@@ -192,7 +206,8 @@ class ViperModel(nn.Module):
         frames = images.flatten(0, -4)
         if self.config.backbone_channels_last and self.training:
             frames = frames.contiguous(memory_format=torch.channels_last)
-        return backbone(frames).unflatten(0, lead)
+        with running_batch_norm(backbone, target and self.config.image_target_batch_norm == "running"):
+            return backbone(frames).unflatten(0, lead)
 
     def frame_features(self, images: Tensor, target: bool = False) -> Tensor:
         """(..., 3, h, w) normalised images of one camera -> (..., P_c, C) grid features, the

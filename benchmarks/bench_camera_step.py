@@ -36,9 +36,19 @@ METERS = re.compile(rb"updt_s:([0-9.]+) data_s:([0-9.]+)")
 OUT = ROOT / "benchmarks" / "results" / "camera_step" / "results.jsonl"
 
 
+def batch_size(flags: list[str]) -> int:
+    """The batch a command line trains with: its --batch_size flag, else its config file's."""
+    for flag in reversed(flags):
+        if flag.startswith("--batch_size="):
+            return int(flag.split("=", 1)[1])
+    config = next(f.split("=", 1)[1] for f in flags if f.startswith("--config_path="))
+    return int(json.loads(Path(config).read_text())["batch_size"])
+
+
 def train_steps(policy: str, data: Path, steps: int, log_freq: int) -> dict:
     """`steps` training steps of `policy`'s camera-track command line; its mean step time."""
     flags = [f for f in (*POLICIES[policy].flags["camera"], *COMMON) if not f.startswith("--log_freq")]
+    batch = batch_size(flags)
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [str(BIN / "lerobot-train"), *flags, f"--dataset.root={data}", "--dataset.repo_id=local/viper_aloha",
                f"--output_dir={Path(tmp) / 'train'}", f"--steps={steps}", f"--log_freq={log_freq}",
@@ -51,7 +61,8 @@ def train_steps(policy: str, data: Path, steps: int, log_freq: int) -> dict:
     meters = [(float(u), float(d)) for u, d in METERS.findall(proc.stdout + proc.stderr)][1:]  # first: warm-up
     if not meters:
         sys.exit(f"no updt_s/data_s lines after the first window in {policy}'s output: raise --steps")
-    return {"step_s": round(statistics.mean(u + d for u, d in meters), 3),
+    step_s = statistics.mean(u + d for u, d in meters)
+    return {"step_s": round(step_s, 3), "batch": batch, "ms_per_sample": round(1000 * step_s / batch, 1),
             "data_s": round(statistics.mean(d for _, d in meters), 4), "windows": len(meters), "wall_s": round(wall, 1),
             "command": " ".join(cmd).replace(str(ROOT) + "/", "").replace(tmp, "<tmp>")}
 
@@ -82,9 +93,10 @@ def main() -> None:
             "command": "benchmarks/bench_camera_step.py " + " ".join(sys.argv[1:])}
     if {"viper", "act"} <= set(policies):
         line["viper_over_act"] = round(policies["viper"]["step_s"] / policies["act"]["step_s"], 2)
+        line["viper_over_act_per_sample"] = round(policies["viper"]["ms_per_sample"] / policies["act"]["ms_per_sample"], 2)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     append_jsonl(args.out, line)
-    print(json.dumps({k: line[k] for k in ("cpu", "probes", "viper_over_act") if k in line}))
+    print(json.dumps({k: line[k] for k in ("cpu", "probes", "viper_over_act", "viper_over_act_per_sample") if k in line}))
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ made in a temporary folder. Results: one JSON with the command, commit, machine 
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -94,6 +95,7 @@ def main():
         sys.exit(f"--data {args.data}: not a LeRobotDataset root (no meta/info.json)")
 
     with tempfile.TemporaryDirectory() as tmp:
+        os.environ[frame_cache.ENV_DIR] = str(Path(tmp) / "frames")  # the run's frame files go with it
         if args.data is None:
             root = Path(tmp) / "ds"
             meta = make_synthetic_dataset(root, repo_id="local/bench", n_episodes=2, length=200,
@@ -101,7 +103,7 @@ def main():
         else:
             # A copy, so that the cold frame cache starts from nothing and the dataset stays untouched.
             root = Path(tmp) / "ds"
-            shutil.copytree(args.data, root, ignore=shutil.ignore_patterns(frame_cache.FOLDER))
+            shutil.copytree(args.data, root)
             meta = LeRobotDataset(repo_id="local/bench", root=root).meta
         if TOP_CAMERA not in meta.video_keys:
             sys.exit(f"{args.data}: no video camera {TOP_CAMERA} (keys: {meta.video_keys})")

@@ -3,7 +3,6 @@ episode once, and rebuilds what a changed dataset invalidates."""
 
 import os
 import pickle
-from pathlib import Path
 
 import pytest
 import torch
@@ -18,6 +17,17 @@ from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
 def _items(root, delta, episodes=None):
     ds = LeRobotDataset(repo_id="local/synthetic", root=root, delta_timestamps=delta, episodes=episodes)
     return ds, [ds[i] for i in range(len(ds))]
+
+
+@pytest.fixture(autouse=True)
+def cache_folder(tmp_path, monkeypatch):
+    """Every test's frame files in its own folder (the user's cache folder otherwise)."""
+    monkeypatch.setenv(frame_cache.ENV_DIR, str(tmp_path / "frames"))
+    return tmp_path / "frames"
+
+
+def _files(root):
+    return sorted((frame_cache.cache_dir_for(root) / TOP_CAMERA).glob("*.u8"))
 
 
 @pytest.fixture
@@ -51,8 +61,8 @@ def test_frames_identical_to_lerobots_decoder(video_dataset, episodes):
     ds, cached = _items(root, delta, episodes)
     assert cached[0][TOP_CAMERA].dtype == torch.float32 and cached[0][TOP_CAMERA].shape == (len(delta[TOP_CAMERA]), 3, 32, 48)
     assert_same(cached, _lerobots(root, delta, episodes))
-    files = sorted((root / frame_cache.FOLDER / TOP_CAMERA).glob("*.u8"))
-    assert len(files) == (3 if episodes is None else 2)
+    assert len(_files(root)) == (3 if episodes is None else 2)
+    assert not [p for p in root.rglob("*") if "frame" in p.name]  # nothing written into the dataset
 
 
 def test_uint8_frames_identical_too(video_dataset):
@@ -81,15 +91,16 @@ def test_a_changed_video_is_decoded_again_and_its_stale_file_removed(video_datas
     root, delta = video_dataset
     ds, _ = _items(root, delta)
     video = root / ds.meta.get_video_file_path(1, TOP_CAMERA)
-    folder = root / frame_cache.FOLDER / TOP_CAMERA
-    before = set(folder.glob("*.u8"))
+    before = set(_files(root))
     stat = video.stat()
     os.utime(video, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # the dataset was rewritten
     n = len(decoding_counted)
     _, again = _items(root, delta)
     assert len(decoding_counted) > n
-    after = set(folder.glob("*.u8"))
-    assert len(after) == 3 and after != before  # new files, the stale ones gone
+    after = set(_files(root))
+    # The episodes share one video file here (LeRobot concatenates them), so all three are rebuilt
+    # and none of the stale files is left.
+    assert len(after) == 3 and after.isdisjoint(before)
     assert_same(again, _lerobots(root, delta))
 
 
@@ -103,13 +114,13 @@ def test_a_failed_decode_leaves_no_file(video_dataset, monkeypatch):
     ds = LeRobotDataset(repo_id="local/synthetic", root=root, delta_timestamps=delta)
     with pytest.raises(RuntimeError, match="decoder crashed"):
         ds[0]
-    assert not list((root / frame_cache.FOLDER).rglob("*.u8*"))
+    assert not list(frame_cache.cache_dir_for(root).rglob("*.u8*"))
 
 
 def test_a_truncated_file_is_rebuilt(video_dataset, decoding_counted):
     root, delta = video_dataset
     _items(root, delta)
-    (path,) = (root / frame_cache.FOLDER / TOP_CAMERA).glob("episode_000000.*.u8")
+    (path,) = (frame_cache.cache_dir_for(root) / TOP_CAMERA).glob("episode_000000.*.u8")
     path.write_bytes(path.read_bytes()[:100])
     n = len(decoding_counted)
     _, again = _items(root, delta)
@@ -119,9 +130,14 @@ def test_a_truncated_file_is_rebuilt(video_dataset, decoding_counted):
 
 def test_cache_folder_override_and_switch(video_dataset, monkeypatch, tmp_path):
     root, delta = video_dataset
+    monkeypatch.delenv(frame_cache.ENV_DIR)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    _items(root, delta, episodes=[0])
+    (folder,) = (tmp_path / "xdg" / "lerobot_policy_viper" / "frames").iterdir()
+    assert folder.name.startswith("ds-") and list(folder.rglob("*.u8"))
     monkeypatch.setenv(frame_cache.ENV_DIR, str(tmp_path / "elsewhere"))
     _items(root, delta, episodes=[0])
-    assert list((tmp_path / "elsewhere").rglob("*.u8")) and not (root / frame_cache.FOLDER).exists()
+    assert list((tmp_path / "elsewhere").rglob("*.u8"))
     frame_cache.uninstall()
     try:
         monkeypatch.setenv(frame_cache.ENV_SWITCH, "0")
@@ -130,13 +146,3 @@ def test_cache_folder_override_and_switch(video_dataset, monkeypatch, tmp_path):
         assert not frame_cache.install("0.7.0") and frame_cache.needs_patch("0.6.1")
     finally:
         assert frame_cache.install()
-
-
-def test_a_read_only_dataset_caches_under_the_users_cache_folder(video_dataset, monkeypatch, tmp_path):
-    root, delta = video_dataset
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    monkeypatch.setattr(frame_cache.os, "access", lambda path, mode: Path(path) != root)
-    _, cached = _items(root, delta, episodes=[1])
-    assert list((tmp_path / "xdg" / "lerobot_policy_viper" / "frames").rglob("*.u8"))
-    assert not (root / frame_cache.FOLDER).exists()
-    assert_same(cached, _lerobots(root, delta, [1]))

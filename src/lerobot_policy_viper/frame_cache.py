@@ -13,15 +13,15 @@ memory-mapped file instead of decoded. Values equal LeRobot's decoder output bit
 in [0, 1] as uint8 / 255, the decoder's own conversion; `tests/test_frame_cache.py` compares
 whole datasets).
 
-Files live in `<dataset root>/.viper_frame_cache/` (or `LEROBOT_POLICY_VIPER_FRAME_CACHE_DIR`, or
-the user's cache folder where the dataset is read-only),
-named by a fingerprint of what they were decoded from (video file size and mtime, the episode's
-span in it, the frame size, the backend): a changed dataset gets new files, and the old ones of
-that camera and episode are removed. A file is written under a temporary name and renamed, so
-a crash never leaves a half-written one, and two processes that build the same episode at once
-both write identical files. Depth videos keep LeRobot's path. Set `LEROBOT_POLICY_VIPER_FRAME_CACHE=0`
-to keep LeRobot's decoding. Like the window cache, it rides along with a pickled dataset into
-spawned DataLoader workers (`window_cache.WorkerHook` installs both).
+Files live in the user's cache folder (`~/.cache/lerobot_policy_viper/frames/<dataset>-<hash of
+its path>/`, or under `LEROBOT_POLICY_VIPER_FRAME_CACHE_DIR`), never inside the dataset, whose
+folder `push_to_hub` uploads. Each file is named by a fingerprint of what it was decoded from
+(video file size and mtime, the episode's span in it, the frame size, the backend): a changed
+dataset gets new files, and the old ones of that camera and episode are removed. A file is
+written under a temporary name and renamed, so a crash never leaves a half-written one, and two
+processes that build the same episode at once both write identical files. Depth videos keep
+LeRobot's path. `LEROBOT_POLICY_VIPER_FRAME_CACHE=0` keeps LeRobot's decoding. Like the window
+cache, it rides along with a pickled dataset into spawned DataLoader workers (`window_cache.WorkerHook` installs both).
 """
 
 import functools
@@ -40,7 +40,7 @@ from .compat_lerobot import in_series
 PATCHED_VERSIONS = ("0.6",)  # release series whose DatasetReader decodes every window from video
 ENV_SWITCH = "LEROBOT_POLICY_VIPER_FRAME_CACHE"
 ENV_DIR = "LEROBOT_POLICY_VIPER_FRAME_CACHE_DIR"
-FOLDER = ".viper_frame_cache"
+FOLDER = "lerobot_policy_viper/frames"  # under the user's cache folder
 _MARK = "_viper_frame_cache"
 
 
@@ -49,18 +49,12 @@ def cache_dir(reader) -> Path:
 
 
 def cache_dir_for(root: str | Path) -> Path:
-    """Where the frame files of the dataset at `root` live: `LEROBOT_POLICY_VIPER_FRAME_CACHE_DIR`/
-    <dataset> if set; else beside the dataset, or under ~/.cache/lerobot_policy_viper/frames/<dataset>
-    where the dataset's folder is read-only (a hub cache, a shared mount)."""
-    root = Path(root)
-    name = hashlib.sha1(str(root.resolve()).encode()).hexdigest()[:12]
-    override = os.environ.get(ENV_DIR)
-    if override:
-        return Path(override) / name
-    if os.access(root, os.W_OK):
-        return root / FOLDER
-    home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return home / "lerobot_policy_viper" / "frames" / name
+    """Where the frame files of the dataset at `root` live: `<LEROBOT_POLICY_VIPER_FRAME_CACHE_DIR
+    or ~/.cache/lerobot_policy_viper/frames>/<dataset folder name>-<hash of its path>`. Not inside
+    the dataset: `LeRobotDataset.push_to_hub` uploads what its folder holds."""
+    root = Path(root).resolve()
+    base = os.environ.get(ENV_DIR) or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / FOLDER
+    return Path(base) / f"{root.name}-{hashlib.sha1(str(root).encode()).hexdigest()[:12]}"
 
 
 def _fingerprint(reader, key: str, ep_idx: int) -> tuple[str, dict]:

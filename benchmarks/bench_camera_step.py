@@ -17,7 +17,6 @@ be told apart by CPU model (`bench.machine`). One line per run is appended to
 import argparse
 import datetime
 import json
-import re
 import statistics
 import subprocess
 import sys
@@ -28,11 +27,10 @@ from pathlib import Path
 from lerobot_policy_viper.bench.grid import COMMON, POLICIES
 from lerobot_policy_viper.bench.machine import cpu_key, machine, machine_info
 from lerobot_policy_viper.bench.probe import step_probe
-from lerobot_policy_viper.bench.runner import append_jsonl, commit, env_vars
+from lerobot_policy_viper.bench.runner import append_jsonl, commit, env_vars, logged_meters
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-METERS = re.compile(rb"updt_s:([0-9.]+) data_s:([0-9.]+)")
 OUT = ROOT / "benchmarks" / "results" / "camera_step" / "results.jsonl"
 
 
@@ -58,7 +56,7 @@ def train_steps(policy: str, data: Path, steps: int, log_freq: int) -> dict:
         wall = time.perf_counter() - start
     if proc.returncode:
         sys.exit(f"lerobot-train ({policy}) failed with exit code {proc.returncode}:\n{proc.stderr.decode()[-3000:]}")
-    meters = [(float(u), float(d)) for u, d in METERS.findall(proc.stdout + proc.stderr)][1:]  # first: warm-up
+    meters = logged_meters(proc.stdout + proc.stderr)
     if not meters:
         sys.exit(f"no updt_s/data_s lines after the first window in {policy}'s output: raise --steps")
     step_s = statistics.mean(u + d for u, d in meters)

@@ -20,7 +20,6 @@ recorded dataset of the config's inputs (`make demo`, or `viper-record --task Tr
 import argparse
 import json
 import os
-import re
 import statistics
 import subprocess
 import sys
@@ -28,10 +27,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from lerobot_policy_viper.bench.runner import logged_meters
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 CONFIG = ROOT / "configs" / "viper_cpu_state.json"
-METERS = re.compile(rb"updt_s:([0-9.]+) data_s:([0-9.]+)")
 
 
 def train(config: Path, data: Path, steps: int, cache: bool, workers: int, log_freq: int = 25) -> dict:
@@ -49,7 +49,7 @@ def train(config: Path, data: Path, steps: int, cache: bool, workers: int, log_f
         wall = time.perf_counter() - start
     if proc.returncode:
         sys.exit(f"lerobot-train failed ({proc.returncode}):\n{proc.stderr.decode()[-2000:]}")
-    meters = [(float(u), float(d)) for u, d in METERS.findall(proc.stdout + proc.stderr)][1:]  # first window: warm-up
+    meters = logged_meters(proc.stdout + proc.stderr)
     if not meters:
         sys.exit("no updt_s/data_s lines in lerobot-train's output: raise --steps")
     updt, data_s = statistics.mean(m[0] for m in meters), statistics.mean(m[1] for m in meters)

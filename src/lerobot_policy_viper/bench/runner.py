@@ -10,6 +10,7 @@ evaluation whose `eval_info.json` exists is not run again, and a cell already in
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -286,6 +287,14 @@ def run_cell(out: Path, cell: Cell, results: Path, note: str, lr: float | None =
            "machine": machine(), "cpu": cpu_key(machine_info()), "commit": commit()}
     append_jsonl(results, row)
     return row
+
+
+METERS = re.compile(rb"updt_s:([0-9.]+) data_s:([0-9.]+)")
+
+
+def logged_meters(output: bytes) -> list[tuple[float, float]]:
+    """(updt_s, data_s) of every log window in a lerobot-train's output after the first (warm-up)."""
+    return [(float(u), float(d)) for u, d in METERS.findall(output)][1:]
 
 
 def commit() -> str | None:

@@ -41,13 +41,11 @@ PATHS = ("as_is", "pyav", "torchcodec", "frame_cache_cold", "frame_cache")
 
 
 def torchcodec_loads() -> bool:
-    from lerobot.utils.import_utils import is_package_available
-
     try:
         import torchcodec.decoders  # noqa: F401  (loads the FFmpeg-backed core)
-    except Exception:  # noqa: BLE001  (any load failure: no system FFmpeg, ABI mismatch)
+    except Exception:  # noqa: BLE001  (any load failure: not installed, no system FFmpeg, ABI mismatch)
         return False
-    return is_package_available("torchcodec")
+    return True
 
 
 def samples_per_second(root, delta, n_samples: int, num_workers: int, backend: str) -> tuple[float, float]:

@@ -24,7 +24,6 @@ LeRobot's path. `LEROBOT_POLICY_VIPER_FRAME_CACHE=0` keeps LeRobot's decoding. L
 cache, it rides along with a pickled dataset into spawned DataLoader workers (`window_cache.WorkerHook` installs both).
 """
 
-import functools
 import hashlib
 import json
 import logging
@@ -167,16 +166,11 @@ def install(version: str | None = None) -> bool:
         return False
     from lerobot.datasets.dataset_reader import DatasetReader
 
+    from .window_cache import _patched
+
     current = DatasetReader._query_videos
     if not getattr(current, _MARK, False):
-
-        @functools.wraps(current)
-        def method(self, *args, **kwargs):
-            return query_videos(current, self, *args, **kwargs)
-
-        method.original = current
-        setattr(method, _MARK, True)
-        DatasetReader._query_videos = method
+        DatasetReader._query_videos = _patched(query_videos, current, _MARK)
     logging.debug("lerobot_policy_viper: frame cache installed for LeRobot %s", lerobot.__version__)
     return True
 

@@ -153,13 +153,15 @@ def reader_state(original, reader) -> dict:
     return state
 
 
-def _patched(replacement, current):
+def _patched(replacement, current, mark: str = _MARK):
+    """A method calling `replacement(current, self, ...)`, with `.original` and the `mark` flag
+    by which install and uninstall recognise it (the frame cache uses its own mark)."""
     @functools.wraps(current)
     def method(self, *args, **kwargs):
         return replacement(current, self, *args, **kwargs)
 
     method.original = current
-    setattr(method, _MARK, True)
+    setattr(method, mark, True)
     return method
 
 

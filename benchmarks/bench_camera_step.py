@@ -3,7 +3,11 @@ through the benchmark's own lerobot-train command lines (`viper-bench`'s flags, 
 workers), beside the speed probe, on the CPU model of the day.
 
     .venv/bin/python benchmarks/bench_camera_step.py --data outputs/bench/data/TransferCube-v0_cam96x128 \\
-        [--steps 30] [--policies viper act] [--note "nothing else running"]
+        [--steps 30] [--policies viper act] [--variant viper_g4 "--policy.windows_per_sample=4 --batch_size=4"] \\
+        [--note "nothing else running"]
+
+`--variant NAME FLAGS` adds a run of the camera track's Viper with FLAGS appended (repeatable).
+Per-window figures divide a step by batch x `windows_per_sample` (the training windows it trains).
 
 The camera cells of `viper-bench` and `benchmarks/camera_curve.py` ran the same presets at very
 different seconds per step on different days; this measures one day's figures so that the days can
@@ -43,10 +47,20 @@ def batch_size(flags: list[str]) -> int:
     return int(json.loads(Path(config).read_text())["batch_size"])
 
 
-def train_steps(policy: str, data: Path, steps: int, log_freq: int) -> dict:
-    """`steps` training steps of `policy`'s camera-track command line; its mean step time."""
-    flags = [f for f in (*POLICIES[policy].flags["camera"], *COMMON) if not f.startswith("--log_freq")]
+def windows_per_sample(flags: list[str]) -> int:
+    """Training windows per sample of a Viper command line (1 for other policies)."""
+    for flag in reversed(flags):
+        if flag.startswith("--policy.windows_per_sample="):
+            return int(flag.split("=", 1)[1])
+    return 1
+
+
+def train_steps(policy: str, data: Path, steps: int, log_freq: int, extra: tuple[str, ...] = ()) -> dict:
+    """`steps` training steps of `policy`'s camera-track command line (with `extra` flags
+    appended); its mean step time."""
+    flags = [f for f in (*POLICIES[policy].flags["camera"], *COMMON, *extra) if not f.startswith("--log_freq")]
     batch = batch_size(flags)
+    windows = batch * windows_per_sample(flags)
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [str(BIN / "lerobot-train"), *flags, f"--dataset.root={data}", "--dataset.repo_id=local/viper_aloha",
                f"--output_dir={Path(tmp) / 'train'}", f"--steps={steps}", f"--log_freq={log_freq}",
@@ -60,7 +74,8 @@ def train_steps(policy: str, data: Path, steps: int, log_freq: int) -> dict:
     if not meters:
         sys.exit(f"no updt_s/data_s lines after the first window in {policy}'s output: raise --steps")
     step_s = statistics.mean(u + d for u, d in meters)
-    return {"step_s": round(step_s, 3), "batch": batch, "ms_per_sample": round(1000 * step_s / batch, 1),
+    return {"step_s": round(step_s, 3), "batch": batch, "windows_per_step": windows,
+            "ms_per_sample": round(1000 * step_s / batch, 1), "ms_per_window": round(1000 * step_s / windows, 1),
             "data_s": round(statistics.mean(d for _, d in meters), 4), "windows": len(meters), "wall_s": round(wall, 1),
             "command": " ".join(cmd).replace(str(ROOT) + "/", "").replace(tmp, "<tmp>")}
 
@@ -72,6 +87,8 @@ def main() -> None:
     ap.add_argument("--log-freq", type=int, default=5, help="LeRobot's log window (steps); the first is dropped")
     ap.add_argument("--policies", nargs="+", default=["viper", "act"], choices=[p for p in POLICIES
                                                                               if "camera" in POLICIES[p].flags])
+    ap.add_argument("--variant", nargs=2, action="append", default=[], metavar=("NAME", "FLAGS"),
+                    help="also train the camera track's Viper with FLAGS appended, recorded as NAME")
     ap.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
@@ -85,6 +102,10 @@ def main() -> None:
     for policy in args.policies:
         policies[policy] = train_steps(policy, args.data.resolve(), args.steps, args.log_freq)
         print(policy, {k: v for k, v in policies[policy].items() if k != "command"}, flush=True)
+    for name, flags in args.variant:
+        policies[name] = {**train_steps("viper", args.data.resolve(), args.steps, args.log_freq, tuple(flags.split())),
+                          "flags": flags}
+        print(name, {k: v for k, v in policies[name].items() if k != "command"}, flush=True)
     line = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "machine": machine(),
             "cpu": cpu_key(machine_info()), "commit": commit(), "note": args.note, "probes": probes,
             "data": str(args.data), "steps": args.steps, "policies": policies,
@@ -92,9 +113,13 @@ def main() -> None:
     if {"viper", "act"} <= set(policies):
         line["viper_over_act"] = round(policies["viper"]["step_s"] / policies["act"]["step_s"], 2)
         line["viper_over_act_per_sample"] = round(policies["viper"]["ms_per_sample"] / policies["act"]["ms_per_sample"], 2)
+    if "act" in policies:
+        line["per_window_over_act"] = {name: round(p["ms_per_window"] / policies["act"]["ms_per_window"], 2)
+                                       for name, p in policies.items() if name != "act"}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     append_jsonl(args.out, line)
-    print(json.dumps({k: line[k] for k in ("cpu", "probes", "viper_over_act", "viper_over_act_per_sample") if k in line}))
+    print(json.dumps({k: line[k] for k in ("cpu", "probes", "viper_over_act", "viper_over_act_per_sample",
+                                           "per_window_over_act") if k in line}))
 
 
 if __name__ == "__main__":

@@ -73,8 +73,8 @@ def random_training_batch(cfg: ViperConfig, batch_size=2, generator=None) -> dic
     batch = {
         OBS_STATE: torch.randn(batch_size, w, s, generator=g),
         f"{OBS_STATE}_is_pad": torch.zeros(batch_size, w, dtype=torch.bool),
-        ACTION: torch.randn(batch_size, cfg.horizon, cfg.action_feature.shape[0], generator=g),
-        f"{ACTION}_is_pad": torch.zeros(batch_size, cfg.horizon, dtype=torch.bool),
+        ACTION: torch.randn(batch_size, len(cfg.action_delta_indices), cfg.action_feature.shape[0], generator=g),
+        f"{ACTION}_is_pad": torch.zeros(batch_size, len(cfg.action_delta_indices), dtype=torch.bool),
     }
     for key, ft in cfg.image_features.items():
         t = len(cfg.image_observation_delta_indices)

@@ -142,7 +142,7 @@ def test_corrupt_checkpoint_is_rejected(tmp_path):
 
 # ------------------------------------------------------------------------------ lerobot-train
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["image", "env_state"])
+@pytest.mark.parametrize("mode", ["image", "image_2_windows", "env_state"])
 def test_lerobot_train_cli_writes_a_checkpoint_that_loads_and_acts(tmp_path, tiny_dataset_root, mode):
     root = tiny_dataset_root
     if mode == "env_state":  # a dataset with no camera: the environment state is the exteroception
@@ -150,13 +150,14 @@ def test_lerobot_train_cli_writes_a_checkpoint_that_loads_and_acts(tmp_path, tin
         make_tiny_dataset(root, n_episodes=2, with_images=False)
     out = tmp_path / "train"
     run([BIN / "lerobot-train", "--dataset.repo_id=local/tiny", f"--dataset.root={root}",
-         "--policy.type=viper", *small_cli_flags(), "--steps=4", "--batch_size=2", "--num_workers=0",
+         "--policy.type=viper", *small_cli_flags({"windows_per_sample": 2} if mode == "image_2_windows" else None),
+         "--steps=4", "--batch_size=2", "--num_workers=0",
          "--save_freq=4", "--log_freq=2", f"--output_dir={out}", "--wandb.enable=false"])
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     assert (ckpt / "model.safetensors").is_file() and (ckpt / "config.json").is_file()
 
     policy = ViperPolicy.from_pretrained(ckpt)
-    assert policy.config.uses_images == (mode == "image")
+    assert policy.config.uses_images == mode.startswith("image")
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))  # as lerobot-eval does
     frames = LeRobotDataset(repo_id="local/tiny", root=root)
     policy.reset()

@@ -320,10 +320,12 @@ def test_image_target_batch_norm_running_normalises_targets_with_the_running_sta
     assert bn.num_batches_tracked.item() - before == updates
     assert policy.model.training and all(m.training for m in policy.model.backbone.modules())  # modes restored
     if mode == "running":
-        frames = [batch[k][:, -len(policy.config.image_target_steps):] for k in policy.config.image_features]
-        real = torch.ones(frames[0].shape[:2], dtype=torch.bool)
+        m = len(policy.config.image_target_steps)
+        frames = [batch[k][:, -m:] for k in policy.config.image_features]
+        t = batch[policy._extero_keys[0]].shape[1]
+        real = torch.ones(frames[0].shape[0], t, dtype=torch.bool)
         running = {k: v.clone() for k, v in policy.model.backbone.state_dict().items()}
-        targets = policy._image_targets(frames, real)
+        targets = policy._image_targets(batch, torch.arange(t - m, t), real, shared=None)[:, -m:]
         assert all(torch.equal(v, policy.model.backbone.state_dict()[k]) for k, v in running.items())
         policy.model.backbone.eval()
         with torch.no_grad():

@@ -55,6 +55,19 @@ class ViperConfig(PreTrainedConfig):
         image_target_steps: sparse k at which the future exteroceptive features are predicted
             and penalised (eq. 5); at most `image_history_frames` of them, each in 1..N. Empty
             disables the exteroceptive prediction.
+        windows_per_sample: training windows g per dataset sample, `image_history_stride` steps
+            apart (anchors t, t+s, .., t+(g-1)s). 1 (default, the paper): every sample is one
+            window at an independently drawn t. With g > 1 the dataset reads one span that covers
+            the g windows (the data windows grow by (g-1)s steps), every distinct camera frame of
+            the span is read and encoded once, and a frame that is a history frame of one window
+            and a target of an earlier one is encoded once for both (its target is the detached
+            history feature, when the targets come from the online backbone in the same BatchNorm
+            mode: `image_target_encoder="online"` and, for a trained BatchNorm backbone,
+            `image_target_batch_norm="batch"`). At the default frames (t-40..t, targets
+            t+10..t+50) g windows encode g+4 frames with gradient and 5 without, against 5g and
+            5g. `batch_size` counts samples, so one step trains batch_size x g windows from
+            batch_size anchors: fewer independent anchors per step, a change to what is learnt (an
+            option to ablate, `configs/README.md`), no effect on inference.
         vision_backbone: torchvision ResNet used for camera features (layer4 maps).
         pretrained_backbone_weights: torchvision weights name, e.g. "ResNet18_Weights.IMAGENET1K_V1"
             (the paper preset); None (the default) trains from scratch and needs no download.
@@ -146,6 +159,7 @@ class ViperConfig(PreTrainedConfig):
     image_history_frames: int = 5
     image_history_stride: int = 10
     image_target_steps: tuple[int, ...] = (10, 20, 30, 40, 50)
+    windows_per_sample: int = 1
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -207,7 +221,7 @@ class ViperConfig(PreTrainedConfig):
             self.state_segments = tuple(self.state_segments)
         for name in ("horizon", "n_action_steps", "proprio_history", "image_history_frames",
                      "image_history_stride", "dim_model", "n_heads", "dim_feedforward", "n_layers",
-                     "joint_embed_dim", "image_token_pool"):
+                     "joint_embed_dim", "image_token_pool", "windows_per_sample"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"`{name}` must be a positive integer, got {value!r}.")
@@ -371,14 +385,22 @@ class ViperConfig(PreTrainedConfig):
                 for i in range(self.image_history_frames)]
 
     @property
+    def window_shifts(self) -> list[int]:
+        """Anchor of each training window of a sample, relative to the sample's t: [0, s, .., (g-1)s]."""
+        return [j * self.image_history_stride for j in range(self.windows_per_sample)]
+
+    @property
     def image_observation_delta_indices(self) -> list[int]:
-        """Camera frames the model uses: history frames, then future target frames."""
-        return self.image_history_offsets + list(self.image_target_steps)
+        """Camera frames the model uses: history frames, then future target frames (of every
+        training window of a sample, each distinct frame once, in time order)."""
+        frames = self.image_history_offsets + list(self.image_target_steps)
+        return sorted({o + shift for o in frames for shift in self.window_shifts})
 
     @property
     def state_observation_delta_indices(self) -> list[int]:
-        """Dense proprio window: H past states (t-H+1..t) and N future ones (t+1..t+N)."""
-        return list(range(1 - self.proprio_history, self.horizon + 1))
+        """Dense proprio window: H past states (t-H+1..t) and N future ones (t+1..t+N), extended
+        to the last training window of a sample (t+(g-1)s+N)."""
+        return list(range(1 - self.proprio_history, self.horizon + self.window_shifts[-1] + 1))
 
     @property
     def observation_delta_indices(self) -> list[int]:
@@ -400,7 +422,7 @@ class ViperConfig(PreTrainedConfig):
 
     @property
     def action_delta_indices(self) -> list[int]:
-        return list(range(self.horizon))
+        return list(range(self.horizon + self.window_shifts[-1]))
 
     @property
     def reward_delta_indices(self) -> None:

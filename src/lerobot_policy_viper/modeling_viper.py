@@ -540,43 +540,86 @@ class ViperPolicy(PreTrainedPolicy):
     def training_inputs(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict, dict]:
         """Split a training batch into model inputs, references and validity masks.
 
+        A sample holds `windows_per_sample` = g training windows (1 by default); they are
+        unfolded into the leading dim, window j of sample b at row b * g + j.
         Returns (state_history, extero, ref, valid) where ref / valid hold "action", "state" and
-        "extero" entries aligned with the model's outputs.
+        "extero" entries aligned with the model's outputs, each with B * g rows.
         """
         check_training_batch(batch, self.config)
-        cfg, h = self.config, self.config.proprio_history
-        ref = {ACTION: batch[ACTION]}
-        valid = {ACTION: ~batch[f"{ACTION}_is_pad"]}
-        state = batch[OBS_STATE]
-        ref["state"], valid["state"] = state[:, h:], ~batch[f"{OBS_STATE}_is_pad"][:, h:]
-        hist_idx, target_idx = window_positions(cfg, batch[self._extero_keys[0]].shape[1])
-        if cfg.uses_images:
-            extero = self.model.camera_features([batch[k][:, hist_idx] for k in self._extero_keys])  # (B, F, P, C)
-            if self.model.n_targets:
-                real = ~torch.stack([batch[f"{k}_is_pad"][:, target_idx] for k in self._extero_keys]).any(0)
-                ref["extero"] = self._image_targets([batch[k][:, target_idx] for k in self._extero_keys], real)
-                valid["extero"] = real
+        h, n = self.config.proprio_history, self.config.horizon
+        state = self._per_window(batch[OBS_STATE], h + n)
+        ref = {ACTION: self._per_window(batch[ACTION], n)}
+        valid = {ACTION: ~self._per_window(batch[f"{ACTION}_is_pad"], n)}
+        ref["state"], valid["state"] = state[:, h:], ~self._per_window(batch[f"{OBS_STATE}_is_pad"], h + n)[:, h:]
+        hist_idx, target_idx = window_positions(self.config, batch[self._extero_keys[0]].shape[1])  # (g, F), (g, M)
+        if self.config.uses_images:
+            extero, image_refs = self._image_inputs(batch, hist_idx, target_idx)
+            if image_refs is not None:
+                ref["extero"], valid["extero"] = image_refs
         else:
             env = batch[OBS_ENV_STATE]
-            extero = env[:, hist_idx]
-            ref["extero"] = env[:, target_idx]
-            valid["extero"] = ~batch[f"{OBS_ENV_STATE}_is_pad"][:, target_idx]
+            extero = env[:, hist_idx].flatten(0, 1)  # (B * g, F, E)
+            ref["extero"] = env[:, target_idx].flatten(0, 1)
+            valid["extero"] = ~batch[f"{OBS_ENV_STATE}_is_pad"][:, target_idx].flatten(0, 1)
         return state[:, :h], extero, ref, valid
 
-    @torch.no_grad()  # targets are never trained through (eq. 5's references)
-    def _image_targets(self, frames: list[Tensor], real: Tensor) -> Tensor:
-        """Target features (B, M, P, C) of the target frames, one (B, M, 3, h_c, w_c) per camera.
+    def _per_window(self, x: Tensor, length: int) -> Tensor:
+        """(B, T, ...) sample windows -> (B * g, length, ...): training window j starts at shift j."""
+        return torch.stack([x[:, s : s + length] for s in self.config.window_shifts], 1).flatten(0, 1)
 
-        Only real target steps (`real`, (B, M)) go through the target encoder, so frames padded
-        past an episode's end never enter batch-norm statistics; padded entries stay zero (masked).
-        """
+    def _image_inputs(self, batch: dict[str, Tensor], hist_idx: Tensor, target_idx: Tensor):
+        """History features (B * g, F, P, C), and (targets (B * g, M, P, C), real (B * g, M)) or None.
+
+        Every distinct history frame of a sample goes through the backbone once (with gradient);
+        the windows gather their F frames from those features."""
+        keys = self._extero_keys
+        frames = hist_idx.unique()  # sorted distinct history positions of the sample window
+        feats = self.model.camera_features([batch[k][:, frames] for k in keys])  # (B, U, P, C)
+        slot = torch.searchsorted(frames, hist_idx)  # (g, F) -> index into `frames`
+        extero = feats[:, slot].flatten(0, 1)
+        if not self.model.n_targets:
+            return extero, None
+        real = ~torch.stack([batch[f"{k}_is_pad"] for k in keys]).any(0)  # (B, T) frame inside the episode
+        shared = (frames, feats) if self._targets_from_history_pass else None
+        table = self._image_targets(batch, target_idx.unique(), real, shared)  # (B, T, P, C)
+        return extero, (table[:, target_idx].flatten(0, 1), real[:, target_idx].flatten(0, 1))
+
+    @property
+    def _targets_from_history_pass(self) -> bool:
+        """Whether a target frame that is also a history frame may take its (detached) history
+        feature: the targets come from the online backbone in the history pass's BatchNorm mode."""
+        cfg = self.config
+        return self.model.target_backbone is None and (
+            cfg.backbone_norm != "batch_norm" or cfg.image_target_batch_norm == "batch")
+
+    @torch.no_grad()  # targets are never trained through (eq. 5's references)
+    def _image_targets(self, batch: dict[str, Tensor], needed: Tensor, real: Tensor,
+                       shared: tuple[Tensor, Tensor] | None) -> Tensor:
+        """Target features (B, T, P, C) at the sample positions `needed` (zero elsewhere).
+
+        A needed position among the history frames of `shared` = (positions, features) takes its
+        detached history feature; the others go through the target encoder, real frames only
+        (`real`, (B, T)), so frames padded past an episode's end never enter batch-norm
+        statistics; padded entries stay zero (masked)."""
+        keys = self._extero_keys
+        b, t = real.shape
         p = sum(h * w for h, w in self.model.camera_grids)
-        target = frames[0].new_zeros(*real.shape, p, self.model.extero_channels)
-        if real.any():
-            feats = self.model.camera_features([f[real] for f in frames], target=True)  # (V, P, C)
-            feats = F.layer_norm(feats, feats.shape[-1:]) if self.config.normalize_image_targets else feats
-            target[real] = feats.to(target.dtype)  # bf16 under autocast (--policy.use_amp=true)
-        return target
+        table = batch[keys[0]].new_zeros(b, t, p, self.model.extero_channels)
+        norm = (lambda f: F.layer_norm(f, f.shape[-1:])) if self.config.normalize_image_targets else (lambda f: f)
+        if shared is not None:
+            positions, feats = shared
+            reuse = torch.isin(needed, positions)
+            hits = needed[reuse]
+            table[:, hits] = norm(feats[:, torch.searchsorted(positions, hits)].detach()).to(table.dtype)
+            needed = needed[~reuse]
+        mask = real[:, needed]  # (B, R)
+        if needed.numel() and mask.any():
+            encoded = norm(self.model.camera_features([batch[k][:, needed][mask] for k in keys], target=True))
+            rest = table.new_zeros(b, needed.numel(), p, self.model.extero_channels)
+            rest[mask] = encoded.to(table.dtype)  # bf16 under autocast (--policy.use_amp=true)
+            table[:, needed] = rest
+        table[~real] = 0
+        return table
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """Loss J_N (eq. 7) on a training batch; returns (loss, {term: float})."""
@@ -660,25 +703,30 @@ class StepHistory:
 
 
 # --------------------------------------------------------------------------- input handling
-def window_positions(config: ViperConfig, length: int) -> tuple[list[int], list[int]]:
-    """Positions of the history frames and of the sparse targets inside a data window.
+def window_positions(config: ViperConfig, length: int) -> tuple[Tensor, Tensor]:
+    """Positions (g, F) of every training window's history frames and (g, M) of its sparse
+    targets inside a sample's exteroceptive window (window j: offsets and targets + shift j).
 
     The window is either the sparse one asked for by `image_observation_delta_indices`
-    (history frames then targets) or the dense one of `state_observation_delta_indices`
-    (t-H+1..t+N, what LeRobot 0.6.1 gives every key without the compat module).
+    (every distinct frame once, in time order) or the dense one of
+    `state_observation_delta_indices` (what LeRobot 0.6.1 gives every key without the compat module).
     """
-    f = config.image_history_frames
     sparse = config.image_observation_delta_indices
-    if length == len(sparse):
-        return list(range(f)), list(range(f, len(sparse)))
     dense = config.state_observation_delta_indices
-    if length != len(dense):
+    if length == len(sparse):
+        position = {o: i for i, o in enumerate(sparse)}.__getitem__
+    elif length == len(dense):
+        position = (config.proprio_history - 1).__add__
+    else:
         raise ValueError(
             f"Expected an exteroceptive window of {len(sparse)} frames {sparse} or {len(dense)} dense "
             f"frames, got {length}."
         )
-    origin = config.proprio_history - 1
-    return [origin + o for o in config.image_history_offsets], [origin + k for k in config.image_target_steps]
+    shifts = config.window_shifts
+    hist = [[position(o + s) for o in config.image_history_offsets] for s in shifts]
+    target = [[position(k + s) for k in config.image_target_steps] for s in shifts]
+    n_targets = len(config.image_target_steps)
+    return torch.tensor(hist, dtype=torch.long), torch.tensor(target, dtype=torch.long).reshape(len(shifts), n_targets)
 
 
 def _check_finite(key: str, value: Tensor) -> None:
@@ -714,14 +762,15 @@ def check_training_batch(batch: dict[str, Tensor], config: ViperConfig) -> None:
     if batch[OBS_STATE].shape[1] != window:
         raise ValueError(
             f"`{OBS_STATE}` window has {batch[OBS_STATE].shape[1]} steps, expected {window} "
-            f"(delta indices {config.state_observation_delta_indices[0]}..{config.horizon})."
+            f"(delta indices {config.state_observation_delta_indices[0]}.."
+            f"{config.state_observation_delta_indices[-1]})."
         )
     for key in [ACTION, f"{ACTION}_is_pad", f"{OBS_STATE}_is_pad"]:
         if key not in batch:
             raise KeyError(f"Training batch lacks `{key}` (was the dataset built with the policy's delta indices?).")
-    if batch[ACTION].shape[1:] != (config.horizon, config.action_feature.shape[0]):
+    if batch[ACTION].shape[1:] != (len(config.action_delta_indices), config.action_feature.shape[0]):
         raise ValueError(
-            f"`{ACTION}` has shape {tuple(batch[ACTION].shape)}; expected (batch, {config.horizon}, "
+            f"`{ACTION}` has shape {tuple(batch[ACTION].shape)}; expected (batch, {len(config.action_delta_indices)}, "
             f"{config.action_feature.shape[0]})."
         )
     _check_finite(ACTION, batch[ACTION])

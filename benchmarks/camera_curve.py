@@ -9,6 +9,11 @@ same 50 held-out evaluation seeds (100000+), real `lerobot-train` and `lerobot-e
     .venv/bin/python benchmarks/camera_curve.py eval    --out outputs/camera_curve --policy act
     .venv/bin/python benchmarks/camera_curve.py report  --out outputs/camera_curve
     .venv/bin/python benchmarks/camera_curve.py all     --out outputs/camera_curve   # the above, in order
+    .venv/bin/python benchmarks/camera_curve.py train   --out outputs/camera_curve --policy viper_g4_lr3e-4 --seed 1001
+
+`--seed` trains another seed of a policy (run folder `train/<policy>_seed<S>`; 1000, the presets'
+seed, keeps `train/<policy>`). Every run records the machine (CPU model) and the speed probe at its
+start (`train/<run>_probe.json`); every evaluated row carries them.
 
 Checkpoints: `lerobot-train` saves every `--save-minutes` of training, expressed in steps through
 `--s-per-step` (measured on this machine beforehand and stated in the results); the wall-clock
@@ -29,8 +34,9 @@ import sys
 import time
 from pathlib import Path
 
+from lerobot_policy_viper.bench.machine import cpu_key, machine, machine_info
+from lerobot_policy_viper.bench.probe import step_probe
 from lerobot_policy_viper.bench.stats import wilson
-from lerobot_policy_viper.bench.machine import machine
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,6 +57,13 @@ POLICIES = {
         "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}", "--policy.image_token_pool=2",
                   "--policy.backbone_channels_last=false"],
         "s_per_step": 2.4,
+    },
+    # `windows_per_sample=4` at 4 samples per batch: the preset's 16 training windows per step from
+    # 4 anchors, each distinct frame encoded once; lr 3e-4 (backbone too).
+    "viper_g4_lr3e-4": {
+        "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}", "--policy.windows_per_sample=4",
+                  "--batch_size=4", "--policy.optimizer_lr=3e-4", "--policy.optimizer_lr_backbone=3e-4"],
+        "s_per_step": 3.0,
     },
     "act": {
         "flags": ["--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false",
@@ -79,6 +92,14 @@ def record(args) -> None:
                     "--image-size", "96x128", "--seed", "0"], check=True, env=env_vars())
 
 
+SEED = 1000  # the presets' training seed
+
+
+def run_name(args, policy: str) -> str:
+    """A training run's folder under `train/`: the policy, and the seed unless it is the presets'."""
+    return policy if args.seed == SEED else f"{policy}_seed{args.seed}"
+
+
 def save_every(args, policy: str) -> int:
     return max(1, round(args.save_minutes * 60 / (args.s_per_step or POLICIES[policy]["s_per_step"])))
 
@@ -91,14 +112,15 @@ def train_command(args, policy: str) -> list[str]:
     """The fresh (not resumed) `lerobot-train` command line of `policy`'s run."""
     every, total = save_every(args, policy), total_steps(args, policy)
     return [str(BIN / "lerobot-train"), *POLICIES[policy]["flags"], f"--dataset.root={data_dir(args.out)}",
-            "--dataset.repo_id=local/viper_aloha", f"--output_dir={args.out / 'train' / policy}", f"--steps={total}",
-            f"--save_freq={every}", "--policy.device=cpu"]
+            "--dataset.repo_id=local/viper_aloha", f"--output_dir={args.out / 'train' / run_name(args, policy)}",
+            f"--steps={total}", f"--save_freq={every}", "--policy.device=cpu", f"--seed={args.seed}"]
 
 
 def train(args) -> None:
     """lerobot-train for `--budget-minutes`, checkpoint every `--save-minutes`; resumes."""
-    run = args.out / "train" / args.policy
-    times_file = run.parent / f"{args.policy}_checkpoint_times.json"
+    name = run_name(args, args.policy)
+    run = args.out / "train" / name
+    times_file = run.parent / f"{name}_checkpoint_times.json"
     times = json.loads(times_file.read_text()) if times_file.is_file() else {}
     total = total_steps(args, args.policy)
     last = run / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
@@ -112,11 +134,13 @@ def train(args) -> None:
         shutil.rmtree(run, ignore_errors=True)
         times = {}
         cmd = train_command(args, args.policy)
+        run.parent.mkdir(parents=True, exist_ok=True)
+        (run.parent / f"{name}_probe.json").write_text(json.dumps(
+            {"machine": machine(), "cpu": cpu_key(machine_info()), "probe_s": step_probe(), "note": args.note}, indent=1))
     offset = max(times.values(), default=0.0)
-    run.parent.mkdir(parents=True, exist_ok=True)
-    (run.parent / f"{args.policy}_command.txt").write_text(" ".join(cmd) + "\n")
+    (run.parent / f"{name}_command.txt").write_text(" ".join(cmd) + "\n")
     start = time.perf_counter()
-    with open(run.parent / f"{args.policy}_train.log", "ab") as log:
+    with open(run.parent / f"{name}_train.log", "ab") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env_vars())
         while proc.poll() is None:
             time.sleep(5)
@@ -127,7 +151,7 @@ def train(args) -> None:
                 return
     _note_checkpoints(run, times, offset, start, times_file)
     if proc.returncode:
-        raise SystemExit(f"lerobot-train failed ({proc.returncode}); see {run.parent / f'{args.policy}_train.log'}")
+        raise SystemExit(f"lerobot-train failed ({proc.returncode}); see {run.parent / f'{name}_train.log'}")
 
 
 def _budget_spent(args, times: dict, total: int) -> bool:
@@ -147,18 +171,21 @@ def _note_checkpoints(run: Path, times: dict, offset: float, start: float, times
 def evaluate(args) -> None:
     """lerobot-eval of the checkpoints nearest each mark, appended to results.jsonl."""
     results = args.out / "results.jsonl"
-    done = ({(r["policy"], r.get("run", 1), r["step"]) for r in map(json.loads, results.read_text().splitlines())}
-            if results.is_file() else set())
-    times = json.loads((args.out / "train" / f"{args.policy}_checkpoint_times.json").read_text())
+    done = ({(r["policy"], r.get("seed", SEED), r.get("run", 1), r["step"])
+             for r in map(json.loads, results.read_text().splitlines())} if results.is_file() else set())
+    name = run_name(args, args.policy)
+    times = json.loads((args.out / "train" / f"{name}_checkpoint_times.json").read_text())
+    probe_file = args.out / "train" / f"{name}_probe.json"
+    trained_on = json.loads(probe_file.read_text()) if probe_file.is_file() else {}
     steps = sorted(map(int, times))
     for mark in args.marks:
         # The checkpoint nearest the mark, never more than a minute past it (a budget is a budget).
         within = [s for s in steps if times[str(s)] <= 60 * (mark + 1)] or steps[:1]
         step = min(within, key=lambda s: abs(times[str(s)] / 60 - mark))
-        if (args.policy, args.run, step) in done:
+        if (args.policy, args.seed, args.run, step) in done:
             continue
-        ckpt = args.out / "train" / args.policy / "checkpoints" / f"{step:06d}" / "pretrained_model"
-        out = args.out / "eval" / f"{args.policy}_{step:06d}"
+        ckpt = args.out / "train" / name / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        out = args.out / "eval" / f"{name}_{step:06d}"
         shutil.rmtree(out, ignore_errors=True)
         cmd = [str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=viper_aloha",
                f"--env.task={TASK}", "--env.obs_type=pixels_agent_pos", f"--env.recording={data_dir(args.out)}",
@@ -166,16 +193,18 @@ def evaluate(args) -> None:
                "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={out}"]
         out.parent.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
-        with open(out.parent / f"{args.policy}_{step:06d}.log", "wb") as log:
+        with open(out.parent / f"{name}_{step:06d}.log", "wb") as log:
             subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, check=True, env=env_vars())
         info = json.loads((out / "eval_info.json").read_text())
         agg = info["overall"]
         n = agg["n_episodes"]
         k = round(agg["pc_success"] * n / 100)
-        row = {"policy": args.policy, "run": args.run, "step": step, "mark_min": mark, "train_min": round(times[str(step)] / 60, 2),
+        row = {"policy": args.policy, "seed": args.seed, "run": args.run, "step": step, "mark_min": mark, "train_min": round(times[str(step)] / 60, 2),
                "success_pct": round(100 * k / n, 1), "successes": k, "episodes": n, "wilson95_pct": wilson(k, n),
                "avg_max_reward": agg.get("avg_max_reward"), "eval_seed": EVAL_SEED,
-               "eval_wall_s": round(time.perf_counter() - start), "note": args.note}
+               "eval_wall_s": round(time.perf_counter() - start), "note": args.note,
+               "train_cpu": trained_on.get("cpu"), "train_probe_s": trained_on.get("probe_s"),
+               "eval_cpu": cpu_key(machine_info())}
         with open(results, "a") as f:
             f.write(json.dumps(row) + "\n")
         print(row, flush=True)
@@ -193,16 +222,20 @@ def report(args) -> None:
                "machine": machine(), "policies": {}}
     fig, ax = plt.subplots(figsize=(6, 4))
     for policy in POLICIES:
-        runs = sorted({r.get("run", 1) for r in rows if r["policy"] == policy})
-        for run in runs:
-            pts = sorted((r for r in rows if r["policy"] == policy and r.get("run", 1) == run), key=lambda r: r["train_min"])
-            latest = run == runs[-1]
+        runs = sorted({(r.get("seed", SEED), r.get("run", 1)) for r in rows if r["policy"] == policy})
+        for seed, run in runs:
+            pts = sorted((r for r in rows if r["policy"] == policy and (r.get("seed", SEED), r.get("run", 1)) == (seed, run)),
+                         key=lambda r: r["train_min"])
+            latest = run == max(r for s_, r in runs if s_ == seed)
+            args.seed = seed
             entry = summary["policies"].setdefault(policy, {"command": " ".join(train_command(args, policy)).replace(f"{ROOT}/", "")})
-            entry["points" if latest else f"points_run{run}"] = pts
+            key = "points" if seed == SEED else f"points_seed{seed}"
+            entry[key if latest else f"{key}_run{run}"] = pts
             x = [r["train_min"] for r in pts]
             y = [r["success_pct"] for r in pts]
             err = [[r["success_pct"] - r["wilson95_pct"][0] for r in pts], [r["wilson95_pct"][1] - r["success_pct"] for r in pts]]
-            label = policy if len(runs) == 1 else f"{policy} run {run}" + ("" if latest else " (earlier)")
+            cpu = pts[0].get("train_cpu") or "CPU not recorded"
+            label = f"{policy} seed {seed}" + ("" if latest else f" run {run} (earlier)") + f" [{cpu}]"
             ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label, alpha=1.0 if latest else 0.45,
                         linestyle="-" if latest else "--")
     ax.set_xlabel("training wall-clock (min, 2-core CPU)")
@@ -210,7 +243,7 @@ def report(args) -> None:
     ax.set_ylim(-2, 102)
     ax.set_title(f"{TASK}, camera 96x128 + joints")
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize="x-small")
     fig.tight_layout()
     dest = ROOT / "benchmarks" / "results" / "camera_curve"
     dest.mkdir(parents=True, exist_ok=True)
@@ -229,6 +262,7 @@ def main() -> None:
     ap.add_argument("--s-per-step", type=float, default=None, help="measured s per step (default: per policy)")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--eval-batch", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=SEED, help="training seed (a run folder per seed)")
     ap.add_argument("--run", type=int, default=1, help="which training run of the policy `eval` rows belong to")
     ap.add_argument("--marks", type=float, nargs="+", default=MARKS_MIN,
                     help="training minutes whose nearest checkpoints `eval` evaluates, in this order")

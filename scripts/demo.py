@@ -61,7 +61,7 @@ NOISE = (b"libtorchcodec", b"libavutil", b"Svt[", b"ctypes", b"torch/_ops.py", b
 
 
 def _noise(line: bytes) -> bool:
-    """torchcodec's fallback traceback and encoder chatter (see README, troubleshooting)."""
+    """torchcodec's fallback traceback and encoder chatter (docs/troubleshooting.md)."""
     return not line.strip() or any(s in line for s in NOISE)
 
 

@@ -1,4 +1,4 @@
-"""The README's main job at toy scale, the examples, and multi-process training with accelerate."""
+"""The main job (make demo) at toy scale, the examples, and multi-process training with accelerate."""
 
 import importlib.util
 import json
@@ -92,7 +92,7 @@ def test_presets_parse_with_lerobot(tmp_path):
 
 
 def test_act_and_diffusion_train_and_evaluate_in_the_same_harness(tmp_path):
-    """The README's ACT / DP commands, at toy scale: same dataset, same env, only --policy.type changes.
+    """The ACT / DP commands of docs/evaluation.md, at toy scale: same dataset, same env, only --policy.type changes.
 
     The camera recording holds no object poses, and the env gives none (pixels_agent_pos): every
     policy sees the top camera and the joints only."""

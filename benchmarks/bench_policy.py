@@ -26,6 +26,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.modeling_viper import ViperPolicy
+from lerobot_policy_viper.bench import sizes
 from lerobot_policy_viper.bench.machine import machine
 
 CAMERA = f"{OBS_IMAGES}.top"
@@ -33,9 +34,7 @@ CAMERA = f"{OBS_IMAGES}.top"
 PRESETS = {
     "paper": ((480, 640), 2, {}, {}),  # Viper's paper settings; ACT's LeRobot defaults
     "paper-pool2": ((480, 640), 2, {"image_token_pool": 2}, {}),  # 80 image tokens per frame, not 300
-    "cpu": ((96, 128), 8,
-            {"dim_model": 256, "n_heads": 8, "dim_feedforward": 1024, "n_layers": 4, "joint_embed_dim": 32},
-            {"dim_model": 256, "n_heads": 8, "dim_feedforward": 1024, "n_encoder_layers": 2}),
+    "cpu": ((96, 128), 8, sizes.VIPER, sizes.ACT),  # the CPU sizes viper-bench trains (bench.sizes)
 }
 
 
@@ -50,7 +49,7 @@ def make(kind, image, overrides, device="cpu"):
         policy = ViperPolicy(ViperConfig(input_features=inputs, output_features=outputs, device=device, **overrides))
     else:
         policy = ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device=device,
-                                     pretrained_backbone_weights=None, **overrides))
+                                     **{"pretrained_backbone_weights": None, **overrides}))
     return policy.to(device)
 
 

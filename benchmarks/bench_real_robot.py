@@ -24,13 +24,13 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.modeling_viper import ViperPolicy
+from lerobot_policy_viper.bench import sizes
 from lerobot_policy_viper.bench.machine import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 JOINTS, CAMERAS, SIZE = 6, ("front", "wrist"), (96, 128)
-VIPER = dict(dim_model=256, n_heads=8, dim_feedforward=1024, n_layers=4, joint_embed_dim=32, device="cpu")
-ACT = dict(dim_model=256, n_heads=8, dim_feedforward=1024, n_encoder_layers=4, n_decoder_layers=1, device="cpu",
-           pretrained_backbone_weights=None)
+VIPER = {**sizes.VIPER, "device": "cpu"}
+ACT = {**sizes.ACT, "device": "cpu"}
 
 
 def features():

@@ -34,6 +34,7 @@ import sys
 import time
 from pathlib import Path
 
+from lerobot_policy_viper.bench import sizes
 from lerobot_policy_viper.bench.machine import cpu_key, machine, machine_info
 from lerobot_policy_viper.bench.probe import step_probe
 from lerobot_policy_viper.bench.stats import wilson
@@ -65,10 +66,10 @@ POLICIES = {
                   "--batch_size=4", "--policy.optimizer_lr=3e-4", "--policy.optimizer_lr_backbone=3e-4"],
         "s_per_step": 3.0,
     },
+    # ACT at the CPU size (`bench.sizes`: chunk 50 executed whole; the runs before 2026-12-17
+    # trained LeRobot's default chunk of 100, said in the results README).
     "act": {
-        "flags": ["--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false",
-                  "--policy.pretrained_backbone_weights=null", "--policy.dim_model=256",
-                  "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=4", "--policy.n_decoder_layers=1",
+        "flags": ["--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", *sizes.flags(sizes.ACT),
                   "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4", "--batch_size=32",
                   "--num_workers=2", "--seed=1000", "--log_freq=50", "--wandb.enable=false"],
         "s_per_step": 1.4,

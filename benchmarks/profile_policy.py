@@ -56,10 +56,10 @@ from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_policy import train_batch  # noqa: E402
+from lerobot_policy_viper.bench import sizes
 from lerobot_policy_viper.bench.machine import machine
 
-SMALL = {"dim_model": 256, "n_heads": 8, "dim_feedforward": 1024, "n_layers": 4, "joint_embed_dim": 32}
-SMALL_ACT = {"dim_model": 256, "n_heads": 8, "dim_feedforward": 1024, "n_encoder_layers": 4, "n_decoder_layers": 1}
+SMALL, SMALL_ACT = sizes.VIPER, sizes.ACT  # the CPU sizes viper-bench trains (bench.sizes)
 # name -> (image (h, w) or None for the state track, batch, Viper overrides, ACT overrides); the CPU presets
 # are configs/viper_cpu_state.json / viper_cpu_pixels.json and the ACT configs the benchmarks train beside them.
 PRESETS = {
@@ -111,7 +111,7 @@ def make(kind, image, overrides, variant="fp32"):
         cfg.backbone_channels_last = "nchw" not in parts
         return ViperPolicy(cfg)
     return ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device="cpu",
-                               pretrained_backbone_weights=None, **overrides))
+                               **{"pretrained_backbone_weights": None, **overrides}))
 
 
 # --------------------------------------------------------------------------- stage timing

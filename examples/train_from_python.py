@@ -11,6 +11,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
+from lerobot_policy_viper.bench.sizes import viper_config
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.modeling_viper import ViperPolicy
 from lerobot_policy_viper.processor_viper import make_viper_pre_post_processors
@@ -22,8 +23,7 @@ def make_config(meta) -> ViperConfig:
     features = dataset_to_policy_features(meta.features)
     outputs = {k: f for k, f in features.items() if k == ACTION}
     inputs = {k: f for k, f in features.items() if k != ACTION}
-    return ViperConfig(input_features=inputs, output_features=outputs, device="cpu",
-                       dim_model=256, n_layers=4, dim_feedforward=1024, optimizer_lr=1e-4)
+    return viper_config(inputs, outputs, device="cpu", optimizer_lr=1e-4)  # the CPU size (bench.sizes)
 
 
 def make_dataset(cfg: ViperConfig, root: Path, meta) -> LeRobotDataset:

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..tasks.tasks import TASKS
+from . import sizes
 
 CONFIGS = Path(__file__).resolve().parents[3] / "configs"
 EVAL_SEED = 100_000  # held-out seeds 100000+, the same for every policy
@@ -75,13 +76,11 @@ COMMON = ("--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=f
           "--log_freq=50")
 _VIPER = {"state": (f"--config_path={CONFIGS / 'viper_cpu_state.json'}", "--policy.scheduler=constant_with_warmup"),
           "camera": (f"--config_path={CONFIGS / 'viper_cpu_pixels.json'}",)}
-_ACT = ("--policy.type=act", "--policy.pretrained_backbone_weights=null", "--policy.dim_model=256",
-        "--policy.dim_feedforward=1024", "--policy.n_encoder_layers=4", "--policy.n_decoder_layers=1",
-        "--policy.chunk_size=50", "--policy.n_action_steps=50", "--policy.optimizer_lr=1e-4",
+# ACT and DP at the CPU sizes of `bench.sizes` (Viper's are in its presets, checked against them).
+_ACT = ("--policy.type=act", *sizes.flags(sizes.ACT), "--policy.optimizer_lr=1e-4",
         "--policy.optimizer_lr_backbone=1e-4", "--seed=1000")
-_DP = ("--policy.type=diffusion", "--policy.pretrained_backbone_weights=null", "--policy.down_dims=[128,256,512]",
-       "--policy.noise_scheduler_type=DDIM", "--policy.num_inference_steps=10", "--policy.horizon=16",
-       "--policy.n_action_steps=8", "--policy.scheduler_name=constant_with_warmup", "--seed=1000")
+_DP = ("--policy.type=diffusion", *sizes.flags(sizes.DP), "--policy.scheduler_name=constant_with_warmup", "--seed=1000")
+_DP_CAMERA = sizes.flags(sizes.DP_CAMERA)
 
 POLICIES: dict[str, PolicySpec] = {
     "viper": PolicySpec("viper", _VIPER, s_per_step={"state": 0.9, "camera": 3.3}),
@@ -92,8 +91,7 @@ POLICIES: dict[str, PolicySpec] = {
         s_per_step={"state": 0.5, "camera": 1.4},
         lr_flags=("--policy.optimizer_lr={lr}", "--policy.optimizer_lr_backbone={lr}")),
     "dp": PolicySpec("dp", {"state": (*_DP, "--batch_size=32"),
-                            "camera": (*_DP, "--policy.crop_shape=[88,120]", "--policy.use_group_norm=true",
-                                       "--batch_size=32")},
+                            "camera": (*_DP, *_DP_CAMERA, "--batch_size=32")},
                      s_per_step={"state": 0.3, "camera": 1.5}),
     # Viper's Table II ablations and the attribution study (each switch alone).
     "viper-actions-only": PolicySpec("viper-actions-only", {k: (*v, "--policy.predict_states=false") for k, v in _VIPER.items()},

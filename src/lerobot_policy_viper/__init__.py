@@ -6,7 +6,9 @@ Importing the package registers `ViperConfig` under the name "viper" (LeRobot's
 (`window_cache`, `LEROBOT_POLICY_VIPER_WINDOW_CACHE=0` turns it off), and decode each video frame
 of a dataset once (`frame_cache`, `LEROBOT_POLICY_VIPER_FRAME_CACHE=0` turns it off). It also registers the
 task suite (`tasks`): gym ids `viper_aloha/<Task>-v0` and `--env.type=viper_aloha`, and two
-hardware-free robots for LeRobot's robot paths (`--robot.type=viper_aloha_sim|viper_mock`).
+hardware-free robots for LeRobot's robot paths (`--robot.type=viper_aloha_sim|viper_mock`); the
+simulator (MuJoCo) loads only when an env is configured or created. LeRobot's torchcodec-fallback
+warning becomes one line (`compat_lerobot.quiet_torchcodec_fallback`).
 Viper behind LeRobot's async policy server: `viper-policy-server` (`deploy.policy_server`).
 """
 
@@ -14,6 +16,7 @@ from . import compat_lerobot, frame_cache, window_cache
 from .configuration_viper import ViperConfig
 
 compat_lerobot.install()
+compat_lerobot.quiet_torchcodec_fallback()
 window_cache.install()
 frame_cache.install()
 

@@ -99,3 +99,34 @@ def register_async_policy(version: str | None = None) -> bool:
     if "viper" not in constants.SUPPORTED_POLICIES:
         constants.SUPPORTED_POLICIES.append("viper")  # the server module holds this same list object
     return True
+
+
+TORCHCODEC_FALLBACK = "'torchcodec' is installed but cannot be loaded"  # LeRobot 0.6's warning, with the load error
+TORCHCODEC_ONE_LINE = ("torchcodec cannot be loaded here (no FFmpeg libraries it supports); LeRobot decodes videos "
+                       "with PyAV instead. scripts/install_ffmpeg.sh installs FFmpeg for the faster torchcodec.")
+
+
+class OneLineTorchcodecFallback(logging.Filter):
+    """LeRobot logs torchcodec's whole load error (one traceback-like page per FFmpeg version it
+    tried) every time it picks a video backend, although decoding then works through PyAV. This
+    filter turns that warning into one line, once per process, and drops its repeats."""
+
+    def __init__(self):
+        super().__init__()
+        self.said = False
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if TORCHCODEC_FALLBACK not in str(record.msg):
+            return True
+        if self.said:
+            return False
+        self.said = True
+        record.msg, record.args = TORCHCODEC_ONE_LINE, ()
+        return True
+
+
+def quiet_torchcodec_fallback() -> None:
+    """Install `OneLineTorchcodecFallback` on the logger of LeRobot's backend choice (once)."""
+    logger = logging.getLogger("lerobot.utils.import_utils")
+    if not any(isinstance(f, OneLineTorchcodecFallback) for f in logger.filters):
+        logger.addFilter(OneLineTorchcodecFallback())

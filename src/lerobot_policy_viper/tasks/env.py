@@ -10,6 +10,7 @@ from .constants import (
     CONTROL_FPS,
     DEFAULT_IMAGE_SIZE,
     DEFAULT_RENDER_PROFILE,
+    OBS_TYPES,
     RENDER_PROFILES,
     TOP_CAMERA,
 )
@@ -17,7 +18,6 @@ from .scenes import build_model
 from .simulator import AlohaSimulator
 from .tasks import MAX_REWARD, Task, get_task
 
-OBS_TYPES = ("pixels_agent_pos", "state", "all")
 
 
 class AlohaTaskEnv(gym.Env):

@@ -13,11 +13,10 @@ from .constants import (
     DEFAULT_RENDER_PROFILE,
     DEFAULT_VIDEO_SIZE,
     EPISODE_STEPS,
+    OBS_TYPES,
     RENDER_PROFILES,
 )
-from .env import OBS_TYPES
 from .recording import Recording
-from .tasks import get_task
 
 
 @EnvConfig.register_subclass("viper_aloha")
@@ -67,6 +66,8 @@ class ViperAlohaEnvConfig(EnvConfig):
         })
 
     def __post_init__(self):
+        from .tasks import get_task  # the simulator (MuJoCo) loads when an env is configured, not at plugin import
+
         task = get_task(self.task)  # unknown names fail here, listing the valid ones
         self._resolve_rendering()
         if self.obs_type not in OBS_TYPES:

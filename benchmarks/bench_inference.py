@@ -1,5 +1,5 @@
 """Milliseconds per action at inference, every variant interleaved: Viper as shipped, Viper with
-each of issue 13's inference changes undone, and LeRobot's ACT (one query per step), at the same
+each of the inference-speed changes (docs/performance.md) undone, and LeRobot's ACT (one query per step), at the same
 image size, in one process.
 
 Timings on this machine drift by 10-30% within minutes, so the variants are not timed one after

@@ -8,7 +8,7 @@ a shared machine are noisy: compare the ratios). Usage:
 
 `paper-pool2` is the paper preset with `--policy.image_token_pool=2` (`configs/viper_paper_pool2.json`;
 ACT unchanged). On CUDA every timer waits for the card (`torch.cuda.synchronize`); the GPU row of
-issue 13 is `--device cuda --presets paper paper-pool2 --batch 16` (the preset's batch), a few
+docs/performance.md is `--device cuda --presets paper paper-pool2 --batch 16` (the preset's batch), a few
 minutes on one card.
 """
 

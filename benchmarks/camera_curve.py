@@ -52,7 +52,7 @@ POLICIES = {
         "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}"],
         "s_per_step": 2.4,
     },
-    # Issue 13's ablation of `image_token_pool=2` (layer4 map 3x4 -> 2x2 tokens per frame at 96x128),
+    # The ablation of `image_token_pool=2` (layer4 map 3x4 -> 2x2 tokens per frame at 96x128),
     # one factor against the preset's run 2 (NCHW backbone then, so NCHW here too); compare at equal steps.
     "viper_pool2": {
         "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}", "--policy.image_token_pool=2",

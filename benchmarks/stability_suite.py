@@ -1,4 +1,4 @@
-"""Issue 10's evidence in one command: the stability suite on the state-track Viper checkpoints of
+"""The stability study's evidence in one command: the stability suite on the state-track Viper checkpoints of
 `viper-bench` (all four tasks), with the controls that must fail, then the runtime monitor as a
 failure predictor.
 

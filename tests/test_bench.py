@@ -76,7 +76,7 @@ def test_grids_cover_the_issue_and_share_cells_once():
     assert {(c.task, c.policy) for c in replanning} == {(t, p) for t in grid_mod.TASKS for p in ("viper-mu5", "viper-chunked")}
     assert all(c.train_key == Cell(c.task, "viper", "state").key for c in replanning)
     assert POLICIES["viper-mu5"].eval_modes == {"mu5": ("--policy.n_action_steps=5",)}
-    pooled = grid("camera-ablations")  # issue 13's token pooling, ablated for success
+    pooled = grid("camera-ablations")  # image-token pooling, ablated for success
     assert {(c.task, c.policy) for c in pooled} == {(t, "viper-pool2") for t in ("TransferCube-v0", "Insertion-v0")}
     assert set(pooled) <= set(everything) and all(c.marks == (30, 60) for c in pooled)
     assert pooled[0].train_flags()[:2] == [*POLICIES["viper"].flags["camera"], "--policy.image_token_pool=2"]

@@ -1,4 +1,4 @@
-"""The committed benchmark scripts that report issue 13's cost figures run and record what they claim."""
+"""The committed benchmark scripts that report the step-cost and inference-speed figures run and record what they claim."""
 
 import importlib.util
 import json

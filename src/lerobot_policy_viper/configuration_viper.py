@@ -81,16 +81,16 @@ class ViperConfig(PreTrainedConfig):
             and "batch_norm" without. Why not GroupNorm from scratch: Viper's image term is
             self-predictive (its targets come from the backbone), and BatchNorm's batch statistics
             make every channel vary across the batch, so the targets cannot collapse to one
-            constant feature map; with GroupNorm they do (`extero_target_std` -> 0.001 in 60 steps
-            on random images), and on Transfer Cube camera data GroupNorm learnt the actions
-            slower (held-out action L1 0.43 vs 0.31 after 40 steps; configs/README.md). Viper's
-            BatchNorm batch is batch x history frames (80 images at batch 16), not a small one.
+            constant feature map; with GroupNorm they do (`extero_target_std` collapses on random
+            images), and on Transfer Cube camera data GroupNorm learnt the actions slower (the
+            measurements: configs/README.md). Viper's
+            BatchNorm batch is batch x history frames, not a small one.
             "frozen_batch_norm" without pretrained weights is refused (every layer would be the
             identity); "group_norm" with them too (it would discard the ImageNet statistics).
         image_token_pool: average-pool each camera's layer4 map with this kernel and stride (ceil
             mode) before it becomes tokens and image-prediction targets. 1 (default, the paper):
             one token per layer4 cell (300 per 480x640 frame); 2 divides the image tokens by about
-            4, and with them the transformer's cost at high resolution (issue 13: a documented,
+            4, and with them the transformer's cost at high resolution (a documented,
             ablated deviation, never the paper preset's default).
         backbone_channels_last: run the backbone's convolutions and BatchNorm on NHWC kernels
             (oneDNN on CPU, cuDNN on CUDA). In training the frames go to the backbone in
@@ -100,7 +100,7 @@ class ViperConfig(PreTrainedConfig):
             them; a checkpoint is always saved in the default layout): with one frame per step,
             NCHW weights would be reordered at every call. Features, loss, gradient and actions
             equal the NCHW ones up to float rounding (tested). False: NCHW throughout. Measured
-            in `benchmarks/profile_policy.py` (issue 13).
+            in `benchmarks/profile_policy.py` (docs/performance.md).
         dim_model: transformer width.
         n_heads: attention heads.
         dim_feedforward: MLP hidden size.

@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from torchvision.models._utils import IntermediateLayerGetter
 from torchvision.ops.misc import FrozenBatchNorm2d
 
+from . import hub
 from .configuration_viper import ViperConfig
 
 
@@ -83,10 +84,9 @@ class ImageBackbone(nn.Module):
 def sdpa_attention():
     """Run `nn.TransformerEncoderLayer`'s attention through `F.scaled_dot_product_attention` in
     eval mode too, as in training. PyTorch's fused inference path for the layer (the
-    `torch.backends.mha` fast path) materialises the attention matrix on CPU: at the paper
-    preset's 1,600 tokens an action took 1141 ms with it against 726 ms without, at 160 tokens
-    no measurable difference (`benchmarks/bench_inference.py`, issue 13). Same outputs up to
-    float rounding (tested)."""
+    `torch.backends.mha` fast path) materialises the attention matrix on CPU, which is slow at the
+    paper preset's 1,600 tokens (`benchmarks/bench_inference.py`, docs/performance.md). Same
+    outputs up to float rounding (tested)."""
     enabled = torch.backends.mha.get_fastpath_enabled()
     torch.backends.mha.set_fastpath_enabled(False)
     try:
@@ -419,8 +419,8 @@ class ViperPolicy(PreTrainedPolicy):
         return self
 
     def _inference_mode(self) -> None:
-        """eval() unless already there: nn.Module.eval walks every submodule (~0.5 ms with a
-        ResNet, and a control step asks three times)."""
+        """eval() unless already there: nn.Module.eval walks every submodule (a ResNet has many,
+        and a control step asks three times)."""
         if self.training or self.model.training:
             self.eval()
 
@@ -636,7 +636,18 @@ class ViperPolicy(PreTrainedPolicy):
         """Called by lerobot-train after every optimizer step: moves the EMA target encoder."""
         self.model.update_target_encoder()
 
-    # ---- checkpoints
+    # ---- checkpoints and the hub
+    def generate_model_card(self, *args, **kwargs):
+        """LeRobot's model card, with what Viper is, the plugin it needs and the paper's citation."""
+        return hub.with_viper_text(super().generate_model_card(*args, **kwargs))
+
+    def push_to_hub(self, repo_id: str, *, train_config=None, dataset_meta=None, private: bool | None = None,
+                    **kwargs) -> str:
+        """Upload to the hub as `lerobot-train --policy.push_to_hub=true` does (`hub.push_policy`):
+        config, weights, model card, and train_config.json when `train_config` is given. The
+        processors push separately (`preprocessor.push_to_hub(repo_id)`), as in lerobot-train."""
+        return hub.push_policy(self, repo_id, train_config, dataset_meta, private)
+
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
         """Load weights, refusing any checkpoint that does not match the config exactly."""

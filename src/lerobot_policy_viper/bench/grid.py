@@ -124,7 +124,7 @@ POLICIES: dict[str, PolicySpec] = {
                                 s_per_step={"state": 0.9}, trains_as="viper"),
     "viper-mu5": PolicySpec("viper-mu5", _VIPER, eval_modes={"mu5": ("--policy.n_action_steps=5",)},
                             s_per_step={"state": 0.9}, trains_as="viper"),
-    # Issue 13's token-count option ablated for success: each camera's layer4 map average-pooled 2x2
+    # The token-count option of the step-cost study (docs/performance.md) ablated for success: each camera's layer4 map average-pooled 2x2
     # (3x4 -> 2x2 image tokens per frame at 96x128; 15x20 -> 8x10 at 480x640). 12% off a camera
     # step in `benchmarks/profile_policy.py`, so calibrated 10% below Viper's 3.3 s.
     "viper-pool2": PolicySpec("viper-pool2", {"camera": (*_VIPER["camera"], "--policy.image_token_pool=2")},
@@ -205,7 +205,7 @@ ATTRIBUTION = ("viper-actions-only", "viper-one-extero-frame", "viper-proprio-1"
 REPLANNING = ("viper-mu5", "viper-chunked")
 # Camera-track variants of Viper against Viper on the same camera data, budget and seeds.
 CAMERA_ABLATIONS = ("viper-pool2",)
-# The tasks of the camera track and of the ablations (the issue's "Transfer Cube first, then Insertion").
+# The tasks of the camera track and of the ablations.
 TWO_TASKS = ("TransferCube-v0", "Insertion-v0")
 LR_VALUES = (3e-5, 1e-4, 3e-4)
 LR_SEARCH_MIN = 10  # short runs

@@ -5,7 +5,7 @@ lerobot-eval runs it), (b) the robot client sends every step (`chunk_size_thresh
 Viper's histories hold the steps it did not see (`deploy.policy_server`).
 
     .venv/bin/python benchmarks/async_sim.py --checkpoint <pretrained_model> --recording <dataset root> \\
-        [--seeds 10] [--modes sync dense sparse] [--out benchmarks/results/async_sim.jsonl]
+        [--seeds 10] [--modes sync dense sparse] [--out benchmarks/results/async_sim/results.jsonl]
 
 The robot is `viper_aloha_sim` (the task behind LeRobot's Robot interface) paced at the task's
 50 Hz by the client; the simulation advances only when an action is executed (a real arm would
@@ -90,7 +90,7 @@ def main() -> None:
     ap.add_argument("--modes", nargs="+", choices=("sync", "dense", "sparse"), default=["sync", "dense", "sparse"])
     ap.add_argument("--actions-per-chunk", type=int, default=50)
     ap.add_argument("--episode-timeout", type=float, default=120.0)
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "async_sim.jsonl")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "async_sim" / "results.jsonl")
     ap.add_argument("--note", default="nothing else running")
     args = ap.parse_args()
     torch.set_num_threads(os.cpu_count() or 1)

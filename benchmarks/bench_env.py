@@ -43,7 +43,7 @@ def main():
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--record-size", type=image_size, default=(96, 128))
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/env.json"))
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/env/env.json"))
     args = ap.parse_args()
 
     stock = step_ms(gym.make("gym_aloha/AlohaTransferCube-v0", obs_type="pixels_agent_pos"), args.steps)

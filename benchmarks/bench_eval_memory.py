@@ -6,7 +6,7 @@ Without a checkpoint it records 2 state-only Transfer Cube demos and trains the 
 (3.3M parameters, `configs/viper_cpu_state.json`) for 5 steps: memory does not depend on how
 well the policy acts. Then it runs lerobot-eval under GNU time for each setting and reports the
 maximum resident set size (GNU time's "Maximum resident set size", the evaluating process and
-its children). Results: benchmarks/results/eval_memory.json.
+its children). Results: benchmarks/results/eval_memory/eval_memory.json.
 """
 
 import argparse
@@ -41,7 +41,7 @@ def main() -> None:
     ap.add_argument("--settings", default="10:480x640,50:240x320",
                     help="batch_size:video HxW pairs, comma-separated (episodes = batch size)")
     ap.add_argument("--note", default="nothing else running")
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "eval_memory.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "eval_memory" / "eval_memory.json")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="eval_memory_"))
     data, ckpt = args.dataset, args.checkpoint

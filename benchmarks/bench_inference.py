@@ -26,7 +26,7 @@ first (warm-up) is reported. All Viper variants hold the same weights. Variants:
 Usage:
 
     .venv/bin/python benchmarks/bench_inference.py [--presets camera paper] [--rounds 6] [--steps 10] \\
-        [--out benchmarks/results/inference.json]
+        [--out benchmarks/results/inference/inference.json]
 """
 
 import argparse
@@ -144,7 +144,7 @@ def main():
     ap.add_argument("--rounds", type=int, default=6, help="timed rounds (after one warm-up round)")
     ap.add_argument("--steps", type=int, default=10, help="select_action calls per variant per round")
     ap.add_argument("--note", default="nothing else running")
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/inference.json"))
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/inference/inference.json"))
     args = ap.parse_args()
     rows = []
     for preset in args.presets:

@@ -4,7 +4,7 @@ Both policies see the same image size and batch in the same run, on the same dev
 a shared machine are noisy: compare the ratios). Usage:
 
     .venv/bin/python benchmarks/bench_policy.py [--presets paper paper-pool2 cpu] [--device cuda]
-        [--batch 16] [--out benchmarks/results/policy.json]
+        [--batch 16] [--out benchmarks/results/policy/policy.json]
 
 `paper-pool2` is the paper preset with `--policy.image_token_pool=2` (`configs/viper_paper_pool2.json`;
 ACT unchanged). On CUDA every timer waits for the card (`torch.cuda.synchronize`); the GPU row of
@@ -161,7 +161,7 @@ def main():
     ap.add_argument("--infer-steps", type=int, default=20)
     ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N: both policies run there")
     ap.add_argument("--batch", type=int, default=None, help="train batch for every preset (default: the preset's)")
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/policy.json"))
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/policy/policy.json"))
     args = ap.parse_args()
     if args.batch is not None and args.batch < 1:
         ap.error(f"--batch must be a positive integer, got {args.batch}")

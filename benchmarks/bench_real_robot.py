@@ -4,7 +4,7 @@ through LeRobot's pre/post-processors as `lerobot-rollout --inference.type=sync`
 LeRobot's ACT with the same inputs and width is timed in the same run for reference (mu = 1, 10
 and its default 100). Weights are random: latency does not depend on them.
 
-    .venv/bin/python benchmarks/bench_real_robot.py [--steps 300] [--out benchmarks/results/real_robot_latency.json]
+    .venv/bin/python benchmarks/bench_real_robot.py [--steps 300] [--out benchmarks/results/real_robot/latency.json]
 """
 
 import argparse
@@ -80,7 +80,7 @@ def build(kind: str, mu: int):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=300)
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "real_robot_latency.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "real_robot" / "latency.json")
     ap.add_argument("--note", default="nothing else running")
     args = ap.parse_args()
     torch.set_num_threads(os.cpu_count() or 1)

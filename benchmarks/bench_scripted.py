@@ -2,7 +2,7 @@
 
 Rendering does not change the physics, so this runs without cameras. Usage:
 
-    .venv/bin/python benchmarks/bench_scripted.py [--seeds 50] [--out benchmarks/results/scripted_success.json]
+    .venv/bin/python benchmarks/bench_scripted.py [--seeds 50] [--out benchmarks/results/scripted/success.json]
 """
 
 import argparse
@@ -19,7 +19,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=50)
     ap.add_argument("--tasks", nargs="+", default=list(TASKS))
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/scripted_success.json"))
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/scripted/success.json"))
     args = ap.parse_args()
     result = {}
     for name in args.tasks:

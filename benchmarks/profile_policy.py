@@ -27,7 +27,7 @@ Variants combine with "+" ("compile+token_pool2"); ACT runs a combination withou
 parts (or not at all where nothing is left). Usage:
 
     .venv/bin/python benchmarks/profile_policy.py [--presets state camera paper] [--variants fp32 bf16] \\
-        [--out benchmarks/results/profile.json]
+        [--out benchmarks/results/profile/profile.json]
 """
 
 import argparse
@@ -288,7 +288,7 @@ def main():
     ap.add_argument("--infer-steps", type=int, default=20)
     ap.add_argument("--data-batches", type=int, default=5)
     ap.add_argument("--note", default="nothing else running")
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/profile.json"))
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results/profile/profile.json"))
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

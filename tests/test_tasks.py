@@ -14,7 +14,7 @@ from lerobot_policy_viper.tasks.env import AlohaTaskEnv
 from lerobot_policy_viper.tasks.tasks import get_task
 
 ALL = list(TASKS)
-# One seed per task whose scripted demonstration succeeds (benchmarks/results/scripted_success.json).
+# One seed per task whose scripted demonstration succeeds (benchmarks/results/scripted/success.json).
 GOOD_SEED = {"TransferCube-v0": 0, "Insertion-v0": 0, "StackCube-v0": 1, "CubeStorage-v0": 0}
 
 

@@ -24,11 +24,25 @@ demo: setup
 test: setup
 	$(PY) -m pytest tests
 
-bench: setup
+# The benchmarks docs/performance.md lists, on two small recorded datasets (10 Transfer Cube demos each:
+# state-only, and 96x128 camera + joints). Run it with nothing else on the machine; each script
+# appends or writes its results (with the machine, commit and note) under benchmarks/results/.
+BENCH_DATA := outputs/bench_data
+$(BENCH_DATA)/state/meta/info.json: | setup
+	$(VENV)/bin/viper-record --task TransferCube-v0 --episodes 10 --image-size none --root $(BENCH_DATA)/state --overwrite
+$(BENCH_DATA)/camera/meta/info.json: | setup
+	$(VENV)/bin/viper-record --task TransferCube-v0 --episodes 10 --image-size 96x128 --root $(BENCH_DATA)/camera --overwrite
+
+bench: setup $(BENCH_DATA)/state/meta/info.json $(BENCH_DATA)/camera/meta/info.json
+	$(PY) benchmarks/bench_import.py
 	$(PY) benchmarks/bench_policy.py
-	$(PY) benchmarks/bench_dataloader.py
+	$(PY) benchmarks/bench_inference.py
+	$(PY) benchmarks/bench_dataloader.py --data $(BENCH_DATA)/camera --height 96 --width 128
+	$(PY) benchmarks/bench_demo_train.py --data $(BENCH_DATA)/state
+	$(PY) benchmarks/bench_camera_step.py --data $(BENCH_DATA)/camera
 	$(PY) benchmarks/bench_env.py
 	$(PY) benchmarks/bench_scripted.py
+	$(PY) benchmarks/results_index.py
 
 clean-venv:
 	rm -rf $(VENV)

@@ -41,8 +41,7 @@ import torch
 
 from lerobot_policy_viper import modeling_viper
 
-sys.path.insert(0, str(Path(__file__).parent))
-from profile_policy import PRESETS, make, observation  # noqa: E402
+from lerobot_policy_viper.bench.workloads import PRESETS, make, observation
 from lerobot_policy_viper.bench.machine import machine
 
 VARIANTS = ("shipped", "nchw", "mha_fastpath", "eval_walk", "before", "compile", "token_pool2", "fuse_bn",

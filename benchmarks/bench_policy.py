@@ -28,6 +28,7 @@ from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.modeling_viper import ViperPolicy
 from lerobot_policy_viper.bench import sizes
 from lerobot_policy_viper.bench.machine import machine
+from lerobot_policy_viper.bench.workloads import train_batch
 
 CAMERA = f"{OBS_IMAGES}.top"
 # name -> (image (h, w), batch, Viper overrides, ACT overrides)
@@ -57,22 +58,6 @@ def sync(device):
     """Wait for queued kernels, so that a timer measures the work and not its launch."""
     if torch.device(device).type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def train_batch(policy, batch_size, image, device="cpu"):
-    cfg, g = policy.config, torch.Generator().manual_seed(0)
-    if isinstance(policy, ViperPolicy):
-        t_state, t_img, n_act = len(cfg.state_observation_delta_indices), len(cfg.image_observation_delta_indices), cfg.horizon
-    else:
-        t_state, t_img, n_act = None, None, cfg.chunk_size
-    def window(t, *shape):
-        return torch.randn(batch_size, *((t,) if t else ()), *shape, generator=g)
-    batch = {OBS_STATE: window(t_state, 14), CAMERA: window(t_img, 3, *image), ACTION: window(n_act, 14),
-             f"{ACTION}_is_pad": torch.zeros(batch_size, n_act, dtype=torch.bool)}
-    if t_state:
-        batch[f"{OBS_STATE}_is_pad"] = torch.zeros(batch_size, t_state, dtype=torch.bool)
-        batch[f"{CAMERA}_is_pad"] = torch.zeros(batch_size, t_img, dtype=torch.bool)
-    return {key: value.to(device) for key, value in batch.items()}
 
 
 def time_train_step(policy, batch, repeats, device="cpu"):

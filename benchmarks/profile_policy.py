@@ -41,77 +41,23 @@ from collections import defaultdict
 from pathlib import Path
 
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
-from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 from torch.utils.flop_counter import FlopCounterMode
 
 from lerobot_policy_viper import modeling_viper, window_cache
 from lerobot_policy_viper.compat_lerobot import resolve_delta_timestamps
-from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.modeling_viper import ViperPolicy
 from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
 
-sys.path.insert(0, str(Path(__file__).parent))
-from bench_policy import train_batch  # noqa: E402
-from lerobot_policy_viper.bench import sizes
 from lerobot_policy_viper.bench.machine import machine
 
-SMALL, SMALL_ACT = sizes.VIPER, sizes.ACT  # the CPU sizes viper-bench trains (bench.sizes)
-# name -> (image (h, w) or None for the state track, batch, Viper overrides, ACT overrides); the CPU presets
-# are configs/viper_cpu_state.json / viper_cpu_pixels.json and the ACT configs the benchmarks train beside them.
-PRESETS = {
-    "state": (None, 32, SMALL, SMALL_ACT),
-    "camera": ((96, 128), 16, SMALL, SMALL_ACT),
-    "paper": ((480, 640), 2, {}, {}),
-}
-VARIANTS = ("fp32", "nchw", "channels_last", "bf16", "compile", "frozen_stem", "token_pool2", "mha_fastpath")
-VIPER_ONLY = ("nchw", "frozen_stem", "token_pool2", "mha_fastpath")
-IMAGE_ONLY = ("nchw", "channels_last", "frozen_stem", "token_pool2")  # nothing to vary without images
-ENV_DIM = 7
+from lerobot_policy_viper.bench.workloads import (  # noqa: E402
+    ENV_DIM, PRESETS, VARIANTS, make, observation, train_batch,
+    variant_for, variant_type)
+
 SDPA_ATTENTION = modeling_viper.sdpa_attention
-
-
-def features(image):
-    inputs = {OBS_STATE: PolicyFeature(FeatureType.STATE, (14,))}
-    if image is None:
-        inputs[OBS_ENV_STATE] = PolicyFeature(FeatureType.ENV, (ENV_DIM,))
-    else:
-        inputs[TOP_CAMERA] = PolicyFeature(FeatureType.VISUAL, (3, *image))
-    return inputs, {ACTION: PolicyFeature(FeatureType.ACTION, (14,))}
-
-
-def variant_type(text: str) -> str:
-    """argparse type of --variants: one of VARIANTS, or several joined by "+"."""
-    unknown = [part for part in text.split("+") if part not in VARIANTS]
-    if unknown:
-        raise argparse.ArgumentTypeError(f"unknown variant {unknown[0]!r} in {text!r}; valid: {VARIANTS}, joined by '+'")
-    return text
-
-
-def variant_for(kind: str, image, variant: str) -> str | None:
-    """The variant as `kind` runs it: without the parts that do not apply to it (Viper-only
-    parts for ACT, image parts for the state track); None if nothing of it applies."""
-    parts = [p for p in variant.split("+") if not (image is None and p in IMAGE_ONLY)
-             and not (kind == "act" and p in VIPER_ONLY)]
-    return "+".join(parts) if parts else None
-
-
-def make(kind, image, overrides, variant="fp32"):
-    inputs, outputs = features(image)
-    parts = variant.split("+")
-    if kind == "viper":
-        cfg = ViperConfig(input_features=inputs, output_features=outputs, device="cpu", **overrides)
-        if "frozen_stem" in parts:  # what pretrained weights select (refused without them: set after validation)
-            cfg.freeze_backbone_stem, cfg.backbone_norm = True, "frozen_batch_norm"
-        if "token_pool2" in parts:
-            cfg.image_token_pool = 2
-        cfg.backbone_channels_last = "nchw" not in parts
-        return ViperPolicy(cfg)
-    return ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device="cpu",
-                               **{"pretrained_backbone_weights": None, **overrides}))
 
 
 # --------------------------------------------------------------------------- stage timing
@@ -208,16 +154,6 @@ def profile_train(policy, batch, variant, repeats, stages):
         if i:  # the first step is warm-up
             rows.append(row)
     return {k: round(statistics.median(r.get(k, 0.0) for r in rows), 4) for k in rows[0]}
-
-
-def observation(image, generator) -> dict:
-    """One random batch-1 observation: joints and the camera frame, or the environment state."""
-    obs = {OBS_STATE: torch.randn(1, 14, generator=generator)}
-    if image is None:
-        obs[OBS_ENV_STATE] = torch.randn(1, ENV_DIM, generator=generator)
-    else:
-        obs[TOP_CAMERA] = torch.rand(1, 3, *image, generator=generator)
-    return obs
 
 
 @torch.no_grad()

@@ -1,0 +1,84 @@
+"""A quick run of every committed benchmark script at toy size: it runs, and writes its results
+file with the machine it ran on. (The figures themselves come from full runs, `make bench`.)"""
+
+import json
+import sys
+
+import pytest
+from helpers import ROOT, run
+
+BENCH = ROOT / "benchmarks"
+
+
+def script(name: str, *args) -> list:
+    return [sys.executable, BENCH / f"{name}.py", *args]
+
+
+def written(path) -> dict:
+    text = path.read_text()
+    rows = [json.loads(line) for line in text.splitlines()] if path.suffix == ".jsonl" else [json.loads(text)]
+    assert rows and all(isinstance(r, dict) for r in rows)
+    return rows[-1]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, args", [
+    ("bench_scripted", ["--seeds", "1", "--tasks", "TransferCube-v0"]),
+    ("bench_env", ["--steps", "3", "--episodes", "1", "--record-size", "48x64"]),
+    ("bench_real_robot", ["--steps", "3", "--note", "smoke test"]),
+    ("bench_inference", ["--presets", "camera", "--variants", "shipped", "act", "--rounds", "1", "--steps", "1",
+                         "--note", "smoke test"]),
+    ("profile_policy", ["--presets", "state", "--variants", "fp32", "--train-repeats", "1", "--infer-steps", "1",
+                        "--data-batches", "1", "--note", "smoke test"]),
+    ("bench_import", ["--repeats", "1", "--note", "smoke test"]),
+])
+def test_a_benchmark_script_runs_at_toy_size_and_records_its_results(tmp_path, name, args):
+    out = tmp_path / ("out.jsonl" if name == "bench_import" else "out.json")
+    run(script(name, *args, "--out", out), timeout=900)
+    assert written(out)
+
+
+@pytest.mark.slow
+def test_bench_dataloader_on_a_recorded_dataset(tiny_dataset_root, tmp_path):
+    out = tmp_path / "decoding.json"
+    run(script("bench_dataloader", "--data", tiny_dataset_root, "--height", "64", "--width", "96", "--samples", "2",
+               "--paths", "as_is", "pyav", "--note", "smoke test", "--out", out), timeout=900)
+    result = written(out)
+    assert "machine" in json.dumps(result)
+
+
+@pytest.mark.slow
+def test_diagnose_camera_on_a_recorded_dataset(tiny_dataset_root, tmp_path):
+    out = tmp_path / "diag.json"
+    run(script("diagnose_camera", "--root", tiny_dataset_root, "--repo-id", "local/tiny", "--variant",
+               "bn:backbone_norm=batch_norm", "--steps", "2", "--batch-size", "2", "--val-episodes", "1",
+               "--val-batches", "1", "--log-every", "1", "--val-every", "2", "--note", "smoke test", "--out", out),
+        timeout=900)
+    assert written(out)
+
+
+@pytest.mark.parametrize("name", ["async_sim", "bench_eval_memory", "camera_curve", "stability_suite",
+                                  "gpu_paper_preset"])
+def test_the_long_benchmarks_parse_their_command_line(name):
+    """Scripts that need a trained checkpoint, hours or a GPU: their command line parses and
+    documents itself (their figures come from runs recorded in benchmarks/results/)."""
+    proc = run(script(name, "--help"), timeout=300)
+    assert "usage:" in proc.stdout
+
+
+def test_camera_curve_names_a_run_folder_per_seed(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("camera_curve", BENCH / "camera_curve.py")
+    cc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cc)
+
+    class Args:
+        out, save_minutes, budget_minutes, s_per_step, seed = tmp_path, 5, 60, 2.0, cc.SEED
+
+    assert cc.run_name(Args, "act") == "act"
+    cmd = cc.train_command(Args, "viper_g4_lr3e-4")
+    assert "--policy.windows_per_sample=4" in cmd and "--batch_size=4" in cmd and f"--seed={cc.SEED}" in cmd
+    Args.seed = 1001
+    assert cc.run_name(Args, "act") == "act_seed1001"
+    assert any(c.endswith("train/act_seed1001") for c in cc.train_command(Args, "act"))

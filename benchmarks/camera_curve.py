@@ -246,11 +246,15 @@ def report(args) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize="x-small")
     fig.tight_layout()
-    dest = ROOT / "benchmarks" / "results" / "camera_curve"
+    dest = args.dest
     dest.mkdir(parents=True, exist_ok=True)
     fig.savefig(dest / "camera_curve.png", dpi=120)
     (dest / "camera_curve.json").write_text(json.dumps(summary, indent=1))
-    print(f"wrote {dest / 'camera_curve.json'} and camera_curve.png")
+    # The evidence beside the summary: every evaluated row, and per run its checkpoint times, probe and command.
+    shutil.copyfile(args.out / "results.jsonl", dest / "results.jsonl")
+    for f in sorted((args.out / "train").glob("*_checkpoint_times.json")) + sorted((args.out / "train").glob("*_probe.json")):
+        shutil.copyfile(f, dest / f.name)
+    print(f"wrote {dest / 'camera_curve.json'}, camera_curve.png and the runs' records")
 
 
 def main() -> None:
@@ -268,6 +272,8 @@ def main() -> None:
     ap.add_argument("--marks", type=float, nargs="+", default=MARKS_MIN,
                     help="training minutes whose nearest checkpoints `eval` evaluates, in this order")
     ap.add_argument("--note", default="nothing else running")
+    ap.add_argument("--dest", type=Path, default=ROOT / "benchmarks" / "results" / "camera_curve",
+                    help="where `report` writes the summary, the plot and the runs' records")
     args = ap.parse_args()
     if args.stage in ("record", "all"):
         record(args)

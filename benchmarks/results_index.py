@@ -33,6 +33,7 @@ SCRIPTS = {  # folder -> the script (or command) that writes it
     "policy": "benchmarks/bench_policy.py",
     "profile": "benchmarks/profile_policy.py",
     "real_robot": "benchmarks/bench_real_robot.py",
+    "replanning": "benchmarks/diagnose_replanning.py",
     "scripted": "benchmarks/bench_scripted.py",
     "stability": "viper-stability (src/lerobot_policy_viper/stability)",
     "stability_monitor": "benchmarks/stability_suite.py",

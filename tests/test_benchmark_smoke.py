@@ -58,7 +58,7 @@ def test_diagnose_camera_on_a_recorded_dataset(tiny_dataset_root, tmp_path):
 
 
 @pytest.mark.parametrize("name", ["async_sim", "bench_eval_memory", "camera_curve", "stability_suite",
-                                  "gpu_paper_preset"])
+                                  "gpu_paper_preset", "diagnose_replanning"])
 def test_the_long_benchmarks_parse_their_command_line(name):
     """Scripts that need a trained checkpoint, hours or a GPU: their command line parses and
     documents itself (their figures come from runs recorded in benchmarks/results/)."""

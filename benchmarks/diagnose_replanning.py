@@ -1,0 +1,225 @@
+"""Why re-planning every step (mu = 1) fails where executing 5 or 50 actions per plan succeeds:
+each lead measured on one trained state-track checkpoint, on held-out seeds.
+
+    .venv/bin/python benchmarks/diagnose_replanning.py --checkpoint <pretrained_model> --task StackCube-v0 \\
+        [--seeds 20] [--first-seed 100000] [--mu 1 5 50] [--max-steps 600] [--note "nothing else running"]
+
+Per seed, the scripted demonstration of that seed (`demos.rollout.record_episode`: the expert's
+actions at every step of the same initial poses) and, per mu, one closed-loop episode of the
+checkpoint (`tasks.closed_loop.run_episode`, up to `--max-steps`, success at 400 steps counted
+apart). Measured:
+
+- **pauses the inputs cannot tell apart**: along the demonstration, the change of the model's
+  normalised inputs (the proprio window and the environment-state frames) from one step to the
+  next, and the longest run of steps with no change while the expert's next action stays the
+  same and then changes (a pause longer than every history window: `pauses`);
+- **departure inside each plan**: at every re-plan after the right arm has stopped, the first
+  planned step k at which the right arm moves from its current command (`departure_k`); a policy
+  that postpones leaves k near-constant while t advances (planned departure t + k keeps moving:
+  slope of t + k over t near 1), a committed one counts k down (slope near 0);
+- **consistency of consecutive plans**: mean |plan_t[k+1] - plan_{t+1}[k]| over k (normalised
+  actions), per step, for plans one step apart (mu = 1);
+- **open-loop against closed-loop error**: the action error against the expert's action at the
+  same step, with the demonstration's own observations fed to the policy (open loop, teacher
+  forcing) and along the policy's own episode (closed loop);
+- **longer episodes**: success by 400 steps and by `--max-steps`;
+- **normalisation statistics**: the dimensions whose standard deviation in the checkpoint's
+  statistics is tiny (a small input noise becomes a large normalised one).
+
+One JSON file (`--out`, default `benchmarks/results/replanning/<task>.json`) with the command,
+commit, machine and note, the per-seed series and the summaries.
+"""
+
+import argparse
+import datetime
+import json
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.envs.utils import preprocess_observation
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+
+from lerobot_policy_viper.bench.machine import cpu_key, machine, machine_info
+from lerobot_policy_viper.bench.runner import commit
+from lerobot_policy_viper.demos.rollout import record_episode
+from lerobot_policy_viper.modeling_viper import ViperPolicy
+from lerobot_policy_viper.tasks import AlohaTaskEnv
+from lerobot_policy_viper.tasks.closed_loop import run_episode
+
+ROOT = Path(__file__).resolve().parents[1]
+RIGHT_ARM = slice(7, 13)  # action / state layout: left arm 0-5, left gripper 6, right arm 7-12, right gripper 13
+STILL = 1e-4  # rad per step below which an arm counts as still
+MOVES = 0.02  # rad from the current command at which a planned arm counts as leaving
+TINY_STD = 1e-3
+
+
+def load(checkpoint: Path, mu: int):
+    policy = ViperPolicy.from_pretrained(checkpoint)
+    policy.config.n_action_steps = mu
+    policy.reset()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    return policy.eval(), pre, post
+
+
+def observation(states: np.ndarray, env_states: np.ndarray, t: int) -> dict:
+    """The env's observation at step t of a demonstration (what `AlohaTaskEnv.observation` gives)."""
+    return {"agent_pos": states[t], "environment_state": env_states[t]}
+
+
+def still_runs(actions: np.ndarray, arm: slice) -> list[tuple[int, int]]:
+    """(start, end) of every run of >= 10 steps in which the arm's commanded joints do not move."""
+    moving = np.abs(np.diff(actions[:, arm], axis=0)).max(1) > STILL
+    runs, start = [], None
+    for t, m in enumerate(moving):
+        if not m and start is None:
+            start = t
+        if m and start is not None:
+            if t - start >= 10:
+                runs.append((start, t))
+            start = None
+    return runs
+
+
+def departure_k(plan: np.ndarray, arm: slice) -> int | None:
+    """First planned step at which the arm moves MOVES rad from the plan's first command (None: never)."""
+    away = np.abs(plan[:, arm] - plan[0, arm]).max(1) > MOVES
+    hits = np.flatnonzero(away)
+    return int(hits[0]) if hits.size else None
+
+
+def slope(ts: list[int], ys: list[int]) -> float | None:
+    return float(np.polyfit(ts, ys, 1)[0]) if len(ts) >= 3 else None
+
+
+def open_loop(policy, pre, post, demo) -> dict:
+    """Teacher forcing: the demonstration's observations in, the policy's first action against the expert's."""
+    policy.reset()
+    errors, inputs = [], []
+    for t in range(len(demo.actions)):
+        batch = pre(preprocess_observation(observation(demo.states, demo.env_states, t)))
+        inputs.append(torch.cat([batch[OBS_STATE].flatten(), batch[OBS_ENV_STATE].flatten()]).numpy())
+        with torch.inference_mode():
+            action = post(policy.select_action(batch))[0].numpy()
+        errors.append(float(np.abs(action - demo.actions[t]).mean()))
+    change = np.linalg.norm(np.diff(np.stack(inputs), axis=0), axis=1)  # per-step input change (normalised)
+    return {"action_l1": errors, "input_change": change.tolist()}
+
+
+def closed_loop(policy, pre, post, demo, task: str, seed: int, max_steps: int) -> dict:
+    """The policy's own episode from the demonstration's seed; every plan's actions kept."""
+    plans, actions, last = {}, [], [None]
+
+    def on_action(t, batch, action):
+        if policy.last_plan is not last[0]:  # a new plan was made at this step
+            plans[t], last[0] = policy.last_plan["action"][0].clone(), policy.last_plan
+        actions.append(post(action)[0].numpy())
+
+    episode = run_episode(policy, pre, post, AlohaTaskEnv(task, obs_type="state"), seed, max_steps=max_steps,
+                          on_action=on_action)
+    steps = sorted(plans)
+    consistency = [float((plans[a][1:] - plans[b][:-1]).abs().mean()) for a, b in zip(steps, steps[1:])
+                   if b == a + 1]
+    l1 = [float(np.abs(a - demo.actions[t]).mean()) for t, a in enumerate(actions) if t < len(demo.actions)]
+    return {"success": episode.success, "steps": episode.steps, "max_reward": episode.max_reward,
+            "success_by_400": episode.success and episode.steps <= 400, "action_l1": l1,
+            "plan_consistency": consistency, "plans": {t: post(plans[t]).numpy() for t in steps}}
+
+
+def departures(plans: dict, pause: tuple[int, int] | None) -> dict:
+    """Departure step inside each plan from the right arm's demonstrated stop until 100 steps after it ends."""
+    if pause is None:
+        return {}
+    start, end = pause
+    window = [t for t in sorted(plans) if start <= t <= end + 100]
+    ks = {t: departure_k(plans[t], RIGHT_ARM) for t in window}
+    leaving = [(t, k) for t, k in ks.items() if k is not None]
+    return {"window": [start, end + 100], "departure_k": {str(t): k for t, k in ks.items()},
+            "planned_departure_slope": slope([t for t, _ in leaving], [t + k for t, k in leaving]),
+            "plans_that_never_leave": sum(k is None for k in ks.values()), "plans": len(ks)}
+
+
+def normalisation_report(policy_dir: Path) -> dict:
+    """Dimensions with a tiny standard deviation in the checkpoint's normalisation statistics."""
+    from safetensors.torch import load_file
+
+    tiny = {}
+    for f in sorted(policy_dir.glob("policy_preprocessor_step_*.safetensors")):
+        for key, value in load_file(str(f)).items():
+            if key.endswith(".std"):
+                idx = torch.flatnonzero(value.flatten() < TINY_STD).tolist()
+                if idx:
+                    tiny[key] = {"dims": idx, "std": [float(value.flatten()[i]) for i in idx]}
+    return tiny
+
+
+def relative(path: Path) -> str:
+    """A path as the results name it: relative to the project where it lies inside it."""
+    path = path.resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", type=Path, required=True, help="a state-track pretrained_model folder")
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=100_000, help="held-out seeds: the benchmark's 100000+")
+    ap.add_argument("--mu", type=int, nargs="+", default=[1, 5, 50])
+    ap.add_argument("--max-steps", type=int, default=600)
+    ap.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    if not (args.checkpoint / "config.json").is_file():
+        sys.exit(f"--checkpoint {args.checkpoint}: no config.json (pass a pretrained_model folder)")
+    out = args.out or ROOT / "benchmarks" / "results" / "replanning" / f"{args.task}.json"
+    env = AlohaTaskEnv(args.task, obs_type="state")
+    per_seed = []
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
+        demo = record_episode(env, seed)
+        if not demo.success:
+            continue
+        pauses = still_runs(demo.actions, RIGHT_ARM)
+        long_pause = max(pauses, key=lambda r: r[1] - r[0]) if pauses else None
+        policy, pre, post = load(args.checkpoint, 1)
+        row = {"seed": seed, "right_arm_pauses": pauses, "open_loop": open_loop(policy, pre, post, demo), "mu": {}}
+        change = np.asarray(row["open_loop"]["input_change"])
+        if long_pause:
+            inside = change[long_pause[0]:long_pause[1]]
+            row["input_change_in_pause"] = {"median": float(np.median(inside)), "min": float(inside.min()),
+                                            "median_elsewhere": float(np.median(np.delete(change, range(*long_pause))))}
+        for mu in args.mu:
+            policy, pre, post = load(args.checkpoint, mu)
+            run = closed_loop(policy, pre, post, demo, args.task, seed, args.max_steps)
+            run["departures"] = departures(run.pop("plans"), long_pause) if mu == 1 else {}
+            row["mu"][str(mu)] = run
+        per_seed.append(row)
+        print(seed, {mu: (r["success_by_400"], r["success"], r["steps"]) for mu, r in row["mu"].items()}, flush=True)
+    summary = {}
+    for mu in map(str, args.mu):
+        runs = [r["mu"][mu] for r in per_seed]
+        summary[mu] = {"success_by_400": sum(r["success_by_400"] for r in runs),
+                       f"success_by_{args.max_steps}": sum(r["success"] for r in runs), "episodes": len(runs),
+                       "closed_loop_action_l1": statistics.mean(statistics.mean(r["action_l1"]) for r in runs)}
+        if mu == "1":
+            slopes = [r["departures"].get("planned_departure_slope") for r in runs]
+            summary[mu]["planned_departure_slope_median"] = statistics.median(s for s in slopes if s is not None) \
+                if any(s is not None for s in slopes) else None
+            summary[mu]["plan_consistency_mean"] = statistics.mean(statistics.mean(r["plan_consistency"]) for r in runs
+                                                                   if r["plan_consistency"])
+    summary["open_loop_action_l1"] = statistics.mean(statistics.mean(r["open_loop"]["action_l1"]) for r in per_seed)
+    line = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "machine": machine(),
+            "cpu": cpu_key(machine_info()), "commit": commit(), "note": args.note,
+            "command": "benchmarks/diagnose_replanning.py " + " ".join(sys.argv[1:]), "task": args.task,
+            "checkpoint": relative(args.checkpoint), "summary": summary,
+            "tiny_std_dims": normalisation_report(args.checkpoint), "seeds": per_seed}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(line, indent=1))
+    print(json.dumps(summary, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -59,19 +59,27 @@ def test_diagnose_camera_on_a_recorded_dataset(tiny_dataset_root, tmp_path):
 
 @pytest.mark.parametrize("name", ["async_sim", "bench_eval_memory", "camera_curve", "stability_suite",
                                   "gpu_paper_preset", "diagnose_replanning"])
-def test_the_long_benchmarks_parse_their_command_line(name):
-    """Scripts that need a trained checkpoint, hours or a GPU: their command line parses and
-    documents itself (their figures come from runs recorded in benchmarks/results/)."""
-    proc = run(script(name, "--help"), timeout=300)
-    assert "usage:" in proc.stdout
+def test_the_long_benchmarks_parse_their_command_line(name, monkeypatch, capsys):
+    """Scripts that need a trained checkpoint, hours or a GPU: they import and their command line
+    parses and documents itself (their figures come from runs recorded in benchmarks/results/)."""
+    module = load(name)
+    monkeypatch.setattr(sys, "argv", [f"{name}.py", "--help"])
+    with pytest.raises(SystemExit) as exit_:
+        module.main()
+    assert exit_.value.code == 0 and "usage:" in capsys.readouterr().out
+
+
+def load(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def test_camera_curve_names_a_run_folder_per_seed(tmp_path):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("camera_curve", BENCH / "camera_curve.py")
-    cc = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cc)
+    cc = load("camera_curve")
 
     class Args:
         out, save_minutes, budget_minutes, s_per_step, seed = tmp_path, 5, 60, 2.0, cc.SEED

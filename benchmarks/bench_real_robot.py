@@ -2,7 +2,7 @@
 camera preset's transformer (width 256, 4 layers), at mu = 1 (re-plan every step) and mu = 10,
 through LeRobot's pre/post-processors as `lerobot-rollout --inference.type=sync` runs it.
 LeRobot's ACT with the same inputs and width is timed in the same run for reference (mu = 1, 10
-and its default 100). Weights are random: latency does not depend on them.
+and its whole chunk, 50, the CPU size of `bench.sizes`). Weights are random: latency does not depend on them.
 
     .venv/bin/python benchmarks/bench_real_robot.py [--steps 300] [--out benchmarks/results/real_robot/latency.json]
 """
@@ -73,8 +73,8 @@ def build(kind: str, mu: int):
     inputs, outputs = features()
     torch.manual_seed(0)
     if kind == "viper":
-        return ViperPolicy(ViperConfig(input_features=inputs, output_features=outputs, n_action_steps=mu, **VIPER))
-    return ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, n_action_steps=mu, **ACT))
+        return ViperPolicy(ViperConfig(input_features=inputs, output_features=outputs, **{**VIPER, "n_action_steps": mu}))
+    return ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, **{**ACT, "n_action_steps": mu}))
 
 
 def main() -> None:
@@ -85,7 +85,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(os.cpu_count() or 1)
     rows = []
-    for kind, mus in (("viper", (1, 10)), ("act", (1, 10, 100))):
+    for kind, mus in (("viper", (1, 10)), ("act", (1, 10, ACT["chunk_size"]))):
         for mu in mus:
             policy = build(kind, mu)
             row = {"policy": kind, "mu": mu, "params_M": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),

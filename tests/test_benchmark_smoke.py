@@ -39,9 +39,12 @@ def test_a_benchmark_script_runs_at_toy_size_and_records_its_results(tmp_path, n
 
 
 @pytest.mark.slow
-def test_bench_dataloader_on_a_recorded_dataset(tiny_dataset_root, tmp_path):
-    out = tmp_path / "decoding.json"
-    run(script("bench_dataloader", "--data", tiny_dataset_root, "--height", "64", "--width", "96", "--samples", "2",
+def test_bench_dataloader_on_a_recorded_dataset(tmp_path):
+    from helpers import BIN
+
+    data, out = tmp_path / "data", tmp_path / "decoding.json"  # one recorded episode, video storage
+    run([BIN / "viper-record", "--task", "TransferCube-v0", "--episodes", "1", "--image-size", "48x64", "--root", data])
+    run(script("bench_dataloader", "--data", data, "--height", "48", "--width", "64", "--samples", "2",
                "--paths", "as_is", "pyav", "--note", "smoke test", "--out", out), timeout=900)
     result = written(out)
     assert "machine" in json.dumps(result)

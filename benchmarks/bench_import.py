@@ -74,6 +74,7 @@ def main() -> None:
                 line[f"rev {args.rev}"] = measure(tree / "src", args.repeats)
             finally:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     append_jsonl(args.out, line)
     print(json.dumps(line, indent=1))
 

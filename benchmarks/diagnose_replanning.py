@@ -57,12 +57,17 @@ MOVES = 0.02  # rad from the current command at which a planned arm counts as le
 TINY_STD = 1e-3
 
 
-def load(checkpoint: Path, mu: int):
+def load(checkpoint: Path):
     policy = ViperPolicy.from_pretrained(checkpoint)
-    policy.config.n_action_steps = mu
-    policy.reset()
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     return policy.eval(), pre, post
+
+
+def at_mu(policy, mu: int):
+    """The same policy executing mu actions per plan (reset rebuilds the action queue for mu)."""
+    policy.config.n_action_steps = mu
+    policy.reset()
+    return policy
 
 
 def observation(states: np.ndarray, env_states: np.ndarray, t: int) -> dict:
@@ -178,22 +183,22 @@ def main() -> None:
     out = args.out or ROOT / "benchmarks" / "results" / "replanning" / f"{args.task}.json"
     env = AlohaTaskEnv(args.task, obs_type="state")
     per_seed = []
+    policy, pre, post = load(args.checkpoint)  # loaded once; every episode starts from reset()
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         demo = record_episode(env, seed)
         if not demo.success:
             continue
         pauses = still_runs(demo.actions, RIGHT_ARM)
         long_pause = max(pauses, key=lambda r: r[1] - r[0]) if pauses else None
-        policy, pre, post = load(args.checkpoint, 1)
-        row = {"seed": seed, "right_arm_pauses": pauses, "open_loop": open_loop(policy, pre, post, demo), "mu": {}}
+        row = {"seed": seed, "right_arm_pauses": pauses, "open_loop": open_loop(at_mu(policy, 1), pre, post, demo),
+               "mu": {}}
         change = np.asarray(row["open_loop"]["input_change"])
         if long_pause:
             inside = change[long_pause[0]:long_pause[1]]
             row["input_change_in_pause"] = {"median": float(np.median(inside)), "min": float(inside.min()),
                                             "median_elsewhere": float(np.median(np.delete(change, range(*long_pause))))}
         for mu in args.mu:
-            policy, pre, post = load(args.checkpoint, mu)
-            run = closed_loop(policy, pre, post, demo, args.task, seed, args.max_steps)
+            run = closed_loop(at_mu(policy, mu), pre, post, demo, args.task, seed, args.max_steps)
             run["departures"] = departures(run.pop("plans"), long_pause) if mu == 1 else {}
             row["mu"][str(mu)] = run
         per_seed.append(row)

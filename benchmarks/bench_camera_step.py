@@ -38,21 +38,20 @@ BIN = Path(sys.executable).parent
 OUT = ROOT / "benchmarks" / "results" / "camera_step" / "results.jsonl"
 
 
+def last_flag(flags: list[str], name: str) -> str | None:
+    """The value of the last `--<name>=` flag (the one draccus keeps), or None."""
+    return next((f.split("=", 1)[1] for f in reversed(flags) if f.startswith(f"--{name}=")), None)
+
+
 def batch_size(flags: list[str]) -> int:
     """The batch a command line trains with: its --batch_size flag, else its config file's."""
-    for flag in reversed(flags):
-        if flag.startswith("--batch_size="):
-            return int(flag.split("=", 1)[1])
-    config = next(f.split("=", 1)[1] for f in flags if f.startswith("--config_path="))
-    return int(json.loads(Path(config).read_text())["batch_size"])
+    value = last_flag(flags, "batch_size")
+    return int(value) if value is not None else int(json.loads(Path(last_flag(flags, "config_path")).read_text())["batch_size"])
 
 
 def windows_per_sample(flags: list[str]) -> int:
     """Training windows per sample of a Viper command line (1 for other policies)."""
-    for flag in reversed(flags):
-        if flag.startswith("--policy.windows_per_sample="):
-            return int(flag.split("=", 1)[1])
-    return 1
+    return int(last_flag(flags, "policy.windows_per_sample") or 1)
 
 
 def train_steps(policy: str, data: Path, steps: int, log_freq: int, extra: tuple[str, ...] = ()) -> dict:

@@ -3,7 +3,7 @@
 Both policies see the same image size and batch in the same run, on the same device (timings on
 a shared machine are noisy: compare the ratios). Usage:
 
-    .venv/bin/python benchmarks/bench_policy.py [--presets paper paper-pool2 cpu] [--device cuda]
+    .venv/bin/python benchmarks/bench_policy.py [--presets paper paper-pool2 camera] [--device cuda]
         [--batch 16] [--out benchmarks/results/policy/policy.json]
 
 `paper-pool2` is the paper preset with `--policy.image_token_pool=2` (`configs/viper_paper_pool2.json`;
@@ -19,39 +19,18 @@ import time
 from pathlib import Path
 
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
-from lerobot.policies.act.configuration_act import ACTConfig
-from lerobot.policies.act.modeling_act import ACTPolicy
-from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from lerobot_policy_viper.configuration_viper import ViperConfig
-from lerobot_policy_viper.modeling_viper import ViperPolicy
-from lerobot_policy_viper.bench import sizes
+from lerobot_policy_viper.bench import workloads
 from lerobot_policy_viper.bench.machine import machine
 from lerobot_policy_viper.bench.workloads import train_batch
 
-CAMERA = f"{OBS_IMAGES}.top"
-# name -> (image (h, w), batch, Viper overrides, ACT overrides)
+# name -> (image (h, w), batch, Viper overrides, ACT overrides): workloads' presets, and the paper preset
+# with pooled image tokens (80 per frame, not 300; `configs/viper_paper_pool2.json`, ACT unchanged)
 PRESETS = {
-    "paper": ((480, 640), 2, {}, {}),  # Viper's paper settings; ACT's LeRobot defaults
-    "paper-pool2": ((480, 640), 2, {"image_token_pool": 2}, {}),  # 80 image tokens per frame, not 300
-    "cpu": ((96, 128), 8, sizes.VIPER, sizes.ACT),  # the CPU sizes viper-bench trains (bench.sizes)
+    "paper": workloads.PRESETS["paper"],  # Viper's paper settings; ACT's LeRobot defaults
+    "paper-pool2": (*workloads.PRESETS["paper"][:2], {"image_token_pool": 2}, workloads.PRESETS["paper"][3]),
+    "camera": workloads.PRESETS["camera"],  # the CPU sizes viper-bench trains (bench.sizes), 96x128
 }
-
-
-def features(h, w):
-    inputs = {OBS_STATE: PolicyFeature(FeatureType.STATE, (14,)), CAMERA: PolicyFeature(FeatureType.VISUAL, (3, h, w))}
-    return inputs, {ACTION: PolicyFeature(FeatureType.ACTION, (14,))}
-
-
-def make(kind, image, overrides, device="cpu"):
-    inputs, outputs = features(*image)
-    if kind == "viper":
-        policy = ViperPolicy(ViperConfig(input_features=inputs, output_features=outputs, device=device, **overrides))
-    else:
-        policy = ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device=device,
-                                     **{"pretrained_backbone_weights": None, **overrides}))
-    return policy.to(device)
 
 
 def sync(device):
@@ -86,8 +65,7 @@ def time_inference(policy, image, steps, device="cpu"):
     g = torch.Generator().manual_seed(1)
     times = []
     for i in range(steps + 1):
-        obs = {OBS_STATE: torch.randn(1, 14, generator=g).to(device),
-               CAMERA: torch.rand(1, 3, *image, generator=g).to(device)}
+        obs = {k: v.to(device) for k, v in workloads.observation(image, g).items()}
         sync(device)
         start = time.perf_counter()
         policy.select_action(obs).cpu()
@@ -159,8 +137,8 @@ def main():
         batch_size = batch_size if args.batch is None else args.batch
         for kind, kw in (("viper", viper_kw), ("act", act_kw)):
             torch.manual_seed(0)
-            rows.append(bench(name, kind, make(kind, image, kw, args.device), batch_size, image, args.train_repeats,
-                              args.infer_steps, args.device))
+            policy = workloads.make(kind, image, kw, device=args.device)
+            rows.append(bench(name, kind, policy, batch_size, image, args.train_repeats, args.infer_steps, args.device))
     card = torch.cuda.get_device_name(args.device) if on_cuda else None
     result = {"machine": f"{machine()}, {torch.get_num_threads()} torch threads",
               "torch": torch.__version__, "cuda": torch.cuda.is_available(), "device": args.device, "card": card,

@@ -1,9 +1,8 @@
 """Where a train step and an inference step spend their time, per stage: Viper against LeRobot's
 ACT on the same image size, batch and machine, in one run.
 
-Train-step stages: data (a batch of the preset's windows from a LeRobotDataset through a
-DataLoader with num_workers=0, with the plugin's window cache and with LeRobot 0.6.1's own
-reader), backbone forward on the history frames, backbone forward on the target frames (Viper's
+Train-step stages (the data loader's share is `benchmarks/bench_dataloader.py`'s and
+`benchmarks/bench_demo_train.py`'s question, not this one's): backbone forward on the history frames, backbone forward on the target frames (Viper's
 no-grad eq. 5 references), transformer forward (Viper's self-attention stack; ACT's encoder,
 decoder and VAE encoder), the rest of the forward (tokenisers, heads, loss), backward, optimizer
 step. Inference stages (one `select_action` per control step at mu = 1, ACT one query per step):
@@ -35,27 +34,23 @@ import contextlib
 import json
 import statistics
 import sys
-import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
 
 import torch
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.act.modeling_act import ACTPolicy
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 from torch.utils.flop_counter import FlopCounterMode
 
-from lerobot_policy_viper import modeling_viper, window_cache
-from lerobot_policy_viper.compat_lerobot import resolve_delta_timestamps
+from lerobot_policy_viper import modeling_viper
 from lerobot_policy_viper.modeling_viper import ViperPolicy
-from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
+from lerobot_policy_viper.testing import TOP_CAMERA
 
 from lerobot_policy_viper.bench.machine import machine
 
-from lerobot_policy_viper.bench.workloads import (  # noqa: E402
-    ENV_DIM, PRESETS, VARIANTS, make, observation, train_batch,
-    variant_for, variant_type)
+from lerobot_policy_viper.bench.workloads import (ENV_DIM, PRESETS, VARIANTS, make, observation, train_batch,
+                                                  variant_for, variant_type)
 
 SDPA_ATTENTION = modeling_viper.sdpa_attention
 
@@ -186,35 +181,6 @@ def profile_inference(policy, image, variant, steps, stages):
     return {k: round(1000 * statistics.median(r.get(k, 0.0) for r in rows), 2) for k in rows[0]}
 
 
-# --------------------------------------------------------------------------- data stage
-def data_seconds_per_batch(root, policy, batch_size, n_batches):
-    """Seconds per batch of the policy's windows, num_workers=0, cache on and off."""
-    out = {}
-    for name, cache in (("window_cache", True), ("lerobot_0.6.1_reader", False)):
-        (window_cache.install if cache else window_cache.uninstall)()
-        meta = LeRobotDataset(repo_id="local/synthetic", root=root).meta
-        ds = LeRobotDataset(repo_id="local/synthetic", root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
-        sampler = torch.utils.data.RandomSampler(ds, num_samples=batch_size * (n_batches + 1),
-                                                 generator=torch.Generator().manual_seed(0))
-        loader = iter(torch.utils.data.DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=0))
-        next(loader)  # warm-up (and the cache's one-off build)
-        t0 = time.perf_counter()
-        for _ in range(n_batches):
-            next(loader)
-        out[name] = round((time.perf_counter() - t0) / n_batches, 4)
-    window_cache.install()
-    return out
-
-
-def dataset_for(preset, image, tmp):
-    root = Path(tmp) / preset
-    # Episodes of the recorded tasks' length (400 steps); video storage as viper-record writes it.
-    length = 200 if image and image[0] > 200 else 400
-    make_synthetic_dataset(root, n_episodes=2 if image else 4, length=length, env_dim=None if image else ENV_DIM,
-                           image_size=image, use_videos=image is not None)
-    return root
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))
@@ -222,38 +188,32 @@ def main():
                     help=f"any of {VARIANTS}, or several joined by '+'")
     ap.add_argument("--train-repeats", type=int, default=3)
     ap.add_argument("--infer-steps", type=int, default=20)
-    ap.add_argument("--data-batches", type=int, default=5)
     ap.add_argument("--note", default="nothing else running")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/profile/profile.json"))
     args = ap.parse_args()
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for preset in args.presets:
-            image, batch_size, viper_kw, act_kw = PRESETS[preset]
-            root = dataset_for(preset, image, tmp)
-            for kind, kw in (("viper", viper_kw), ("act", act_kw)):
+    for preset in args.presets:
+        image, batch_size, viper_kw, act_kw = PRESETS[preset]
+        for kind, kw in (("viper", viper_kw), ("act", act_kw)):
+            done = set()
+            for variant in (variant_for(kind, image, v) for v in args.variants):
+                if variant is None or variant in done:
+                    continue
+                done.add(variant)
                 torch.manual_seed(0)
-                data = data_seconds_per_batch(root, make(kind, image, kw), batch_size, args.data_batches)
-                done = set()
-                for variant in (variant_for(kind, image, v) for v in args.variants):
-                    if variant is None or variant in done:
-                        continue
-                    done.add(variant)
-                    torch.manual_seed(0)
-                    policy, stages = make(kind, image, kw, variant), Stages()
-                    apply_variant(policy, variant, stages)
-                    batch = train_batch(policy, batch_size, image or (1, 1))
-                    if image is None:
-                        batch = state_track_batch(policy, batch)
-                    row = {"preset": preset, "policy": kind, "variant": variant, "image": image, "batch": batch_size,
-                           "params_M": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
-                           "data_s_per_batch": data,
-                           "train_gflop": train_gflops(policy, batch) if variant == "fp32" else None,
-                           "train_s": profile_train(policy, batch, variant, args.train_repeats, stages),
-                           "inference_ms": profile_inference(policy, image, variant, args.infer_steps, stages)}
-                    print(json.dumps(row), flush=True)
-                    rows.append(row)
-                    write(args, rows)  # row by row: an interrupted profile keeps what it measured
+                policy, stages = make(kind, image, kw, variant), Stages()
+                apply_variant(policy, variant, stages)
+                batch = train_batch(policy, batch_size, image or (1, 1))
+                if image is None:
+                    batch = state_track_batch(policy, batch)
+                row = {"preset": preset, "policy": kind, "variant": variant, "image": image, "batch": batch_size,
+                       "params_M": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
+                       "train_gflop": train_gflops(policy, batch) if variant == "fp32" else None,
+                       "train_s": profile_train(policy, batch, variant, args.train_repeats, stages),
+                       "inference_ms": profile_inference(policy, image, variant, args.infer_steps, stages)}
+                print(json.dumps(row), flush=True)
+                rows.append(row)
+                write(args, rows)  # row by row: an interrupted profile keeps what it measured
     print(f"wrote {args.out}")
 
 

@@ -29,7 +29,7 @@ def written(path) -> dict:
     ("bench_inference", ["--presets", "camera", "--variants", "shipped", "act", "--rounds", "1", "--steps", "1",
                          "--note", "smoke test"]),
     ("profile_policy", ["--presets", "state", "--variants", "fp32", "--train-repeats", "1", "--infer-steps", "1",
-                        "--data-batches", "1", "--note", "smoke test"]),
+                        "--note", "smoke test"]),
     ("bench_import", ["--repeats", "1", "--note", "smoke test"]),
 ])
 def test_a_benchmark_script_runs_at_toy_size_and_records_its_results(tmp_path, name, args):

@@ -1,5 +1,5 @@
 """The policies and inputs the speed benchmarks time (`benchmarks/profile_policy.py`,
-`benchmarks/bench_inference.py`, `benchmarks/bench_policy.py`), in one module instead of scripts
+`benchmarks/bench_inference.py`, `benchmarks/bench_policy.py`, `benchmarks/bench_camera_step.py`), in one module instead of scripts
 importing each other: the presets (image size, batch, CPU sizes from `bench.sizes`), the variants
 (kernel, precision and token options), the policies built from them, and random batches and
 observations of the right shapes."""
@@ -56,19 +56,20 @@ def variant_for(kind: str, image, variant: str) -> str | None:
     return "+".join(parts) if parts else None
 
 
-def make(kind, image, overrides, variant="fp32"):
+def make(kind, image, overrides, variant="fp32", device="cpu"):
+    """A Viper or ACT policy of the preset's inputs on `device`, with the variant's options applied."""
     inputs, outputs = features(image)
     parts = variant.split("+")
     if kind == "viper":
-        cfg = ViperConfig(input_features=inputs, output_features=outputs, device="cpu", **overrides)
+        cfg = ViperConfig(input_features=inputs, output_features=outputs, device=device, **overrides)
         if "frozen_stem" in parts:  # what pretrained weights select (refused without them: set after validation)
             cfg.freeze_backbone_stem, cfg.backbone_norm = True, "frozen_batch_norm"
         if "token_pool2" in parts:
             cfg.image_token_pool = 2
         cfg.backbone_channels_last = "nchw" not in parts
-        return ViperPolicy(cfg)
-    return ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device="cpu",
-                               **{"pretrained_backbone_weights": None, **overrides}))
+        return ViperPolicy(cfg).to(device)
+    return ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device=device,
+                               **{"pretrained_backbone_weights": None, **overrides})).to(device)
 
 
 def observation(image, generator) -> dict:

@@ -22,6 +22,7 @@ SCHEDULERS = ("none", "constant_with_warmup", "cosine_annealing_with_warmup")
 BACKBONE_NORMS = ("frozen_batch_norm", "batch_norm", "group_norm")
 IMAGE_TARGET_ENCODERS = ("online", "ema")
 IMAGE_TARGET_BATCH_NORMS = ("batch", "running")
+RUNTIMES = ("torch", "onnx")
 PRETRAINED_BACKBONE_LR = 1e-5  # the paper's (and ACT's) learning rate for a pretrained backbone
 ALOHA_STATE_SEGMENTS = (6, 1, 6, 1)  # left arm, left gripper, right arm, right gripper
 
@@ -140,6 +141,11 @@ class ViperConfig(PreTrainedConfig):
         action_loss_weight: lambda, L1 on actions (release: 1.0).
         temporal_ensemble_coeff: if set, ACT's temporal ensembling over the predicted chunks
             (for comparison only; the paper executes mu actions with no ensembling).
+        runtime: what computes a plan at inference: "torch" (this package's `ViperModel`) or
+            "onnx" (ONNX Runtime on the graphs `viper-export` writes beside the checkpoint:
+            `encoder.onnx` for camera frames, `planner.onnx` for the plan; CPU only, needs the
+            `export` extra). Training always runs PyTorch. `viper-export` writes "onnx" into the
+            exported folder's config; `--policy.runtime=torch` loads the same folder in PyTorch.
         optimizer_lr: AdamW learning rate (release: 1e-5).
         optimizer_lr_backbone: backbone learning rate. None (default) picks 1e-5 with pretrained
             weights (the release) and `optimizer_lr` without (a backbone trained from scratch
@@ -205,6 +211,7 @@ class ViperConfig(PreTrainedConfig):
 
     # Inference.
     temporal_ensemble_coeff: float | None = None
+    runtime: str = "torch"
 
     # Training presets.
     optimizer_lr: float = 1e-5
@@ -295,6 +302,8 @@ class ViperConfig(PreTrainedConfig):
                 "`n_action_steps` must be 1 with temporal ensembling (the policy is queried every step), "
                 f"got {self.n_action_steps}."
             )
+        if self.runtime not in RUNTIMES:
+            raise ValueError(f"`runtime` must be one of {RUNTIMES}, got {self.runtime!r}.")
         if self.image_target_batch_norm not in IMAGE_TARGET_BATCH_NORMS:
             raise ValueError(f"`image_target_batch_norm` must be one of {IMAGE_TARGET_BATCH_NORMS}, "
                              f"got {self.image_target_batch_norm!r}.")

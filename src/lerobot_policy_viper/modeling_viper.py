@@ -7,6 +7,7 @@ The policy executes the first mu actions and re-plans (receding horizon).
 """
 
 import bisect
+import logging
 import contextlib
 import copy
 from collections import deque
@@ -403,8 +404,44 @@ class ViperPolicy(PreTrainedPolicy):
             else None
         )
         self.monitor = None  # an optional stability monitor (lerobot_policy_viper.stability.monitor)
+        self.onnx_model = None  # ONNX Runtime in place of `model` at inference (config.runtime="onnx")
         self._backbone_layout = torch.contiguous_format
         self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config: ViperConfig | None = None, **kwargs):
+        """PreTrainedPolicy.from_pretrained, and with `runtime="onnx"` the exported graphs of that
+        folder (or hub repository) loaded into ONNX Runtime."""
+        policy = super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        if policy.config.runtime == "onnx":
+            from .export.onnx_runtime import OnnxViperModel, graph_files
+
+            folder = Path(pretrained_name_or_path)
+            if not folder.is_dir():  # a hub repository: its graphs, from the same revision and cache
+                from huggingface_hub import hf_hub_download
+
+                where = {k: kwargs[k] for k in ("revision", "cache_dir", "token", "local_files_only") if k in kwargs}
+                files = [hf_hub_download(str(pretrained_name_or_path), name, **where) for name in graph_files(policy.config)]
+                folder = Path(files[0]).parent
+            policy.onnx_model = OnnxViperModel(folder, policy.config)
+            logging.info(f"Viper plans with ONNX Runtime ({folder})")
+        return policy
+
+    def _runtime_model(self):
+        """What plans at inference: the ONNX graphs with `runtime="onnx"`, else `model`."""
+        if self.config.runtime == "torch":
+            return self.model
+        if self.onnx_model is None:
+            raise RuntimeError("`runtime='onnx'` plans with exported graphs: load the policy with "
+                               "ViperPolicy.from_pretrained(<a viper-export folder>), or set runtime='torch'.")
+        return self.onnx_model
+
+    def _frame_features(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """{camera key: (B, P_c, C) features} of one observation's frames (the backbone's only call at inference)."""
+        frames = {key: batch[key] for key in self.config.image_features}
+        if self.config.runtime == "onnx":
+            return self._runtime_model().frame_features(frames)
+        return {key: self.model.frame_features(f) for key, f in frames.items()}
 
     # ---- backbone weight layout
     def train(self, mode: bool = True):
@@ -477,11 +514,12 @@ class ViperPolicy(PreTrainedPolicy):
         if step is None:
             step = 0 if self._state_history.last_step is None else self._state_history.last_step + 1
         self._state_history.put(step, batch[OBS_STATE])
+        if not self.config.uses_images:
+            self._extero_histories[OBS_ENV_STATE].put(step, batch[OBS_ENV_STATE])
+            return step
+        features = self._frame_features(batch) if encode else dict.fromkeys(self._extero_histories)
         for key, history in self._extero_histories.items():
-            if not self.config.uses_images:
-                history.put(step, batch[key])
-            else:
-                history.put(step, self.model.frame_features(batch[key]) if encode else None)
+            history.put(step, features[key])
         return step
 
     def _read_by_a_later_plan(self, queued: int) -> bool:
@@ -514,7 +552,7 @@ class ViperPolicy(PreTrainedPolicy):
         elif self._state_history.last_step is None:
             raise RuntimeError("Viper cannot plan before its first observation: pass a batch.")
         step = self._state_history.last_step if step is None else step
-        self.last_plan = self.model(*self._history_inputs(step))
+        self.last_plan = self._runtime_model()(*self._history_inputs(step))
         if self.monitor is not None:
             self.monitor.update(self.last_plan)
         return self.last_plan

@@ -21,11 +21,14 @@ first (warm-up) is reported. All Viper variants hold the same weights. Variants:
                   (`torch.fx.experimental.optimization.fuse`; same outputs up to rounding)
     fx_inference  shipped, the backbone through `optimization.optimize_for_inference` (the folding,
                   and oneDNN's blocked layout with prepacked weights where its heuristic wants it)
+    onnx          shipped, exported by `viper-export` and run by ONNX Runtime (`--policy.runtime=onnx`;
+                  the export time is reported apart, and the largest action difference from shipped
+                  over the timed calls)
     act           LeRobot's ACT with `n_action_steps=1` (one query per step)
 
 Usage:
 
-    .venv/bin/python benchmarks/bench_inference.py [--presets camera paper] [--rounds 6] [--steps 10] \\
+    .venv/bin/python benchmarks/bench_inference.py [--presets state camera paper] [--rounds 6] [--steps 10] \\
         [--out benchmarks/results/inference/inference.json]
 """
 
@@ -34,6 +37,7 @@ import contextlib
 import json
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -45,12 +49,13 @@ from lerobot_policy_viper.bench.workloads import PRESETS, make, observation
 from lerobot_policy_viper.bench.machine import machine
 
 VARIANTS = ("shipped", "nchw", "mha_fastpath", "eval_walk", "before", "compile", "token_pool2", "fuse_bn",
-            "fx_inference", "act")
+            "fx_inference", "onnx", "act")
+IMAGE_ONLY = ("nchw", "token_pool2", "fuse_bn", "fx_inference")
 SDPA_ATTENTION = modeling_viper.sdpa_attention
 # the inference changes each Viper variant undoes
 UNDONE = {"shipped": set(), "nchw": {"nchw"}, "mha_fastpath": {"mha_fastpath"}, "eval_walk": {"eval_walk"},
           "before": {"nchw", "mha_fastpath", "eval_walk"}, "compile": set(), "token_pool2": set(), "fuse_bn": set(),
-          "fx_inference": set()}
+          "fx_inference": set(), "onnx": set()}
 
 
 def build(preset: str, variant: str):
@@ -87,31 +92,51 @@ def fx_backbone(policy, variant: str) -> float:
     return diff
 
 
+def onnx_policy(policy, folder: Path):
+    """The policy saved, exported by viper-export and loaded with `runtime="onnx"`; (policy, export s)."""
+    from lerobot_policy_viper.export.onnx_export import export_onnx
+    from lerobot_policy_viper.modeling_viper import ViperPolicy
+
+    policy.save_pretrained(folder / "ckpt")
+    start = time.perf_counter()
+    export_onnx(folder / "ckpt", folder / "onnx")
+    export_s = round(time.perf_counter() - start, 1)
+    return ViperPolicy.from_pretrained(folder / "onnx").eval(), export_s
+
+
 def observations(preset: str, n: int) -> list[dict]:
     g = torch.Generator().manual_seed(1)
     return [observation(PRESETS[preset][0], g) for _ in range(n)]
 
 
-def block(policy, undone: set, obs: list[dict]) -> list[float]:
-    """Seconds of each select_action call of one block, from a reset."""
+def block(policy, undone: set, obs: list[dict], actions: list | None = None) -> list[float]:
+    """Seconds of each select_action call of one block, from a reset (the actions appended to `actions`)."""
     modeling_viper.sdpa_attention = contextlib.nullcontext if "mha_fastpath" in undone else SDPA_ATTENTION
     policy.reset()
     times = []
     with torch.no_grad():
         for o in obs:
             start = time.perf_counter()
-            policy.select_action(o)
+            action = policy.select_action(o)
             times.append(time.perf_counter() - start)
+            if actions is not None:
+                actions.append(action)
     modeling_viper.sdpa_attention = SDPA_ATTENTION
     return times
 
 
 def bench_preset(preset: str, variants, rounds: int, steps: int) -> dict:
+    if PRESETS[preset][0] is None:  # nothing of a backbone to vary on the state track
+        variants = [v for v in variants if v not in IMAGE_ONLY]
     policies = {v: build(preset, v) for v in variants}
     viper = [v for v in variants if v != "act"]
     for v in viper[1:]:  # every Viper variant holds the same weights
         policies[v][0].load_state_dict(policies[viper[0]][0].state_dict())
     fx_max_abs_diff = {v: fx_backbone(policies[v][0], v) for v in ("fuse_bn", "fx_inference") if v in policies}
+    export_s, tmp = None, tempfile.TemporaryDirectory()
+    if "onnx" in policies:
+        onnx, export_s = onnx_policy(policies["onnx"][0], Path(tmp.name))
+        policies["onnx"] = (onnx, set())
     obs = observations(preset, steps)
     compile_s = None
     if "compile" in policies:
@@ -121,14 +146,19 @@ def bench_preset(preset: str, variants, rounds: int, steps: int) -> dict:
         block(*policies["compile"], obs[:2])  # the compilation itself
         compile_s = round(time.perf_counter() - start, 1)
     times = {v: [] for v in variants}
+    actions = {v: [] for v in ("shipped", "onnx") if v in variants}
     for r in range(rounds + 1):
         for v in variants:
-            t = block(*policies[v], obs)
+            t = block(*policies[v], obs, actions.get(v))
             if r:  # round 0 is warm-up
                 times[v] += t
+    tmp.cleanup()
     ms = {v: round(1000 * statistics.median(t), 2) for v, t in times.items()}
     row = {"preset": preset, "image": PRESETS[preset][0], "rounds": rounds, "steps_per_block": steps, "ms_per_action": ms,
-           "compile_s": compile_s, "fx_max_abs_diff": fx_max_abs_diff}
+           "compile_s": compile_s, "fx_max_abs_diff": fx_max_abs_diff, "onnx_export_s": export_s}
+    if len(actions) == 2:
+        row["onnx_max_action_diff"] = max((a - b).abs().max().item()
+                                          for a, b in zip(actions["shipped"], actions["onnx"], strict=True))
     if "act" in ms:
         row["x_act"] = {v: round(m / ms["act"], 2) for v, m in ms.items() if v != "act"}
     if "before" in ms:
@@ -138,7 +168,7 @@ def bench_preset(preset: str, variants, rounds: int, steps: int) -> dict:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--presets", nargs="+", default=["camera", "paper"], choices=list(PRESETS))
+    ap.add_argument("--presets", nargs="+", default=["state", "camera", "paper"], choices=list(PRESETS))
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     ap.add_argument("--rounds", type=int, default=6, help="timed rounds (after one warm-up round)")
     ap.add_argument("--steps", type=int, default=10, help="select_action calls per variant per round")

@@ -15,6 +15,7 @@ machine.
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -37,7 +38,10 @@ def evaluate(policy: Path, data: Path, task: str, episodes: int, out: Path) -> d
            f"--eval.n_episodes={episodes}", f"--eval.batch_size={min(episodes, 10)}", "--eval.use_async_envs=false",
            f"--seed={EVAL_SEED}", f"--output_dir={out}"]
     start = time.perf_counter()
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "HF_HUB_OFFLINE": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if proc.returncode:
+        sys.exit(f"lerobot-eval failed ({' '.join(cmd)}):\n{proc.stderr[-3000:]}")
     metrics = json.loads((out / "eval_info.json").read_text())["per_task"][0]["metrics"]
     return {"command": " ".join(cmd).replace(f"{ROOT}/", ""), "wall_s": round(time.perf_counter() - start),
             "successes": metrics["successes"], "sum_rewards": metrics["sum_rewards"],

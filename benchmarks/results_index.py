@@ -30,6 +30,7 @@ SCRIPTS = {  # folder -> the script (or command) that writes it
     "eval_memory": "benchmarks/bench_eval_memory.py",
     "import": "benchmarks/bench_import.py",
     "inference": "benchmarks/bench_inference.py",
+    "onnx_parity": "benchmarks/onnx_parity.py",
     "policy": "benchmarks/bench_policy.py",
     "profile": "benchmarks/profile_policy.py",
     "real_robot": "benchmarks/bench_real_robot.py",

@@ -26,7 +26,7 @@ def written(path) -> dict:
     ("bench_scripted", ["--seeds", "1", "--tasks", "TransferCube-v0"]),
     ("bench_env", ["--steps", "3", "--episodes", "1", "--record-size", "48x64"]),
     ("bench_real_robot", ["--steps", "3", "--note", "smoke test"]),
-    ("bench_inference", ["--presets", "camera", "--variants", "shipped", "act", "--rounds", "1", "--steps", "1",
+    ("bench_inference", ["--presets", "camera", "--variants", "shipped", "onnx", "act", "--rounds", "1", "--steps", "1",
                          "--note", "smoke test"]),
     ("profile_policy", ["--presets", "state", "--variants", "fp32", "--train-repeats", "1", "--infer-steps", "1",
                         "--note", "smoke test"]),

@@ -18,6 +18,8 @@ from lerobot.utils.import_utils import register_third_party_plugins
 register_third_party_plugins()
 assert "lerobot_policy_viper" in sys.modules
 assert "mujoco" not in sys.modules and "lerobot_policy_viper.tasks.tasks" not in sys.modules, "simulator loaded"
+import lerobot_policy_viper.modeling_viper
+assert not {"onnx", "onnxruntime", "onnxscript"} & set(sys.modules), "the export extra loaded without runtime='onnx'"
 import gymnasium as gym
 from lerobot.envs.configs import EnvConfig
 from lerobot.robots.config import RobotConfig

@@ -155,10 +155,17 @@ def normalisation_report(policy_dir: Path) -> dict:
     for f in sorted(policy_dir.glob("policy_preprocessor_step_*.safetensors")):
         for key, value in load_file(str(f)).items():
             if key.endswith(".std"):
-                idx = torch.flatnonzero(value.flatten() < TINY_STD).tolist()
+                idx = torch.nonzero(value.flatten() < TINY_STD).flatten().tolist()
                 if idx:
                     tiny[key] = {"dims": idx, "std": [float(value.flatten()[i]) for i in idx]}
     return tiny
+
+
+def plain(value):
+    """json.dumps' fallback for numpy values in the series."""
+    if isinstance(value, np.ndarray | np.generic):
+        return value.tolist()
+    raise TypeError(f"not JSON serializable: {type(value).__name__}")
 
 
 def relative(path: Path) -> str:
@@ -222,7 +229,7 @@ def main() -> None:
             "checkpoint": relative(args.checkpoint), "summary": summary,
             "tiny_std_dims": normalisation_report(args.checkpoint), "seeds": per_seed}
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(line, indent=1))
+    out.write_text(json.dumps(line, indent=1, default=plain))
     print(json.dumps(summary, indent=1))
 
 

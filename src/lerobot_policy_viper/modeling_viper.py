@@ -403,7 +403,7 @@ class ViperPolicy(PreTrainedPolicy):
             if config.temporal_ensemble_coeff is not None
             else None
         )
-        self.monitor = None  # an optional stability monitor (lerobot_policy_viper.stability.monitor)
+        self.monitor = None  # an optional monitor: stability.monitor.StabilityMonitor or stability.failure_monitor.FailureMonitor
         self.onnx_model = None  # ONNX Runtime in place of `model` at inference (config.runtime="onnx")
         self._backbone_layout = torch.contiguous_format
         self.reset()
@@ -552,9 +552,10 @@ class ViperPolicy(PreTrainedPolicy):
         elif self._state_history.last_step is None:
             raise RuntimeError("Viper cannot plan before its first observation: pass a batch.")
         step = self._state_history.last_step if step is None else step
-        self.last_plan = self._runtime_model()(*self._history_inputs(step))
+        inputs = self._history_inputs(step)
+        self.last_plan = self._runtime_model()(*inputs)
         if self.monitor is not None:
-            self.monitor.update(self.last_plan)
+            self.monitor.update(self.last_plan, state_history=inputs[0], step=step)
         return self.last_plan
 
     def predict_action_chunk(self, batch: dict[str, Tensor], step: int | None = None, **kwargs) -> Tensor:

@@ -33,7 +33,9 @@ class StabilityMonitor:
         self._previous: dict[str, torch.Tensor] | None = None
         self._rising = None
 
-    def update(self, plan: dict[str, torch.Tensor]) -> None:
+    def update(self, plan: dict[str, torch.Tensor], state_history: torch.Tensor | None = None,
+               step: int | None = None) -> None:
+        """One re-plan (the window and step the policy passes are not read here)."""
         ref = self.reference() if self.reference is not None else self._shifted(self._previous)
         self._previous = plan
         if ref is None:

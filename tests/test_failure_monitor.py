@@ -1,0 +1,118 @@
+"""The failure monitor: each signal measures what it says, the policy feeds it at every re-plan,
+the combination separates what it was fitted to separate, and the alarm is a flag and a log line."""
+
+import logging
+
+import numpy as np
+import pytest
+import torch
+from helpers import small_config
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+
+from lerobot_policy_viper.modeling_viper import ViperPolicy
+from lerobot_policy_viper.stability.failure_monitor import (SIGNALS, Combination, FailureMonitor, action_range,
+                                                            features, fit_combination)
+
+S = 14
+
+
+def config(mu=1):
+    return small_config(image=None, env_dim=7, n_action_steps=mu)
+
+
+def plan_from(states: torch.Tensor, actions: torch.Tensor) -> dict:
+    return {"state": states[None], "action": actions[None]}
+
+
+def test_state_error_is_the_forecast_error_of_the_past_plans():
+    cfg = config()
+    n, h = cfg.horizon, cfg.proprio_history
+    trajectory = torch.randn(40, S)
+    monitor = FailureMonitor(cfg, k=3)
+    for t in range(10, 20):  # plans that forecast the trajectory exactly
+        monitor.update(plan_from(trajectory[t + 1:t + 1 + n], torch.zeros(n, S)), trajectory[None, t - h + 1:t + 1], t)
+    assert np.allclose(monitor.episode_signals()[:, SIGNALS.index("state_error")], 0.0, atol=1e-6)
+    wrong = FailureMonitor(cfg, k=1)
+    for t in range(10, 12):  # off by 0.5 in every dimension
+        wrong.update(plan_from(trajectory[t + 1:t + 1 + n] + 0.5, torch.zeros(n, S)), trajectory[None, t - h + 1:t + 1], t)
+    assert wrong.episode_signals()[1, SIGNALS.index("state_error")] == pytest.approx(0.5, abs=1e-5)
+
+
+def test_consistent_plans_do_not_disagree_and_elapsed_counts_steps():
+    cfg = config(mu=2)
+    n = cfg.horizon
+    actions, states = torch.randn(60, S), torch.randn(60, S)
+    monitor = FailureMonitor(cfg, episode_steps=100)
+    for t in (0, 2, 4):  # plans of one underlying trajectory, each mu steps after the last
+        monitor.update(plan_from(states[t:t + n], actions[t:t + n]))
+    sig = monitor.episode_signals()
+    assert np.allclose(sig[1:, SIGNALS.index("plan_disagreement")], 0.0) and np.allclose(sig[1:, SIGNALS.index("v_n")], 0.0)
+    assert list(sig[:, SIGNALS.index("elapsed")]) == pytest.approx([0.0, 0.02, 0.04])
+    monitor.update(plan_from(states[6:6 + n], actions[6:6 + n] + 1.0))
+    assert monitor.episode_signals()[-1, SIGNALS.index("plan_disagreement")] == pytest.approx(1.0, abs=1e-5)
+    assert monitor.episode_signals()[-1, SIGNALS.index("v_n")] > 0
+
+
+def test_action_excess_measures_the_distance_outside_the_demonstrations_range():
+    stats = {"action": {"min": np.full(S, -1.0), "max": np.full(S, 3.0), "mean": np.full(S, 1.0), "std": np.full(S, 2.0)}}
+    low, high = action_range(stats)
+    assert np.allclose(low, -1.0) and np.allclose(high, 1.0)
+    cfg = config()
+    monitor = FailureMonitor(cfg, low, high)
+    inside = torch.zeros(cfg.horizon, S)
+    outside = inside.clone()
+    outside[0, 0] = 1.5  # 0.5 beyond the range in one dimension
+    monitor.update(plan_from(torch.zeros(cfg.horizon, S), inside))
+    monitor.update(plan_from(torch.zeros(cfg.horizon, S), outside))
+    assert list(monitor.episode_signals()[:, SIGNALS.index("action_excess")]) == pytest.approx([0.0, 0.5])
+
+
+@pytest.mark.parametrize("mu", [1, 3])
+def test_the_policy_feeds_the_monitor_at_every_replan(mu):
+    torch.manual_seed(0)
+    policy = ViperPolicy(config(mu)).eval()
+    policy.monitor = FailureMonitor(policy.config)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(12):
+        policy.select_action({OBS_STATE: torch.randn(2, S, generator=g), OBS_ENV_STATE: torch.randn(2, 7, generator=g)})
+    sig = policy.monitor.episode_signals(1)
+    assert sig.shape == (len(range(0, 12, mu)), len(SIGNALS))
+    assert list(sig[:, SIGNALS.index("elapsed")] * 400) == pytest.approx(list(range(0, 12, mu)))
+    assert (sig[1:, SIGNALS.index("state_error")] > 0).all() and np.isfinite(sig).all()
+    policy.reset()
+    assert policy.monitor.signals == [] and policy.monitor.alarm is False
+
+
+def synthetic_episodes(n, rng):
+    """Failures whose forecast error grows, successes whose does not (other signals noise)."""
+    out = []
+    for i in range(n):
+        failed = i % 2 == 0
+        r = 40
+        sig = rng.normal(0.1, 0.02, (r, len(SIGNALS)))
+        if failed:
+            sig[:, 0] += np.linspace(0, 1.0, r)
+        out.append({"signals": sig, "failed": failed})
+    return out
+
+
+def test_the_combination_separates_what_it_was_fitted_on_and_alarms_once(tmp_path, caplog):
+    rng = np.random.default_rng(0)
+    combo = fit_combination(synthetic_episodes(40, rng), false_alarm_target=0.1)
+    assert combo.weights[0] > 0 or combo.weights[len(SIGNALS)] > 0  # forecast error's mean or max raises the score
+    held_out = synthetic_episodes(40, rng)
+    peaks = [(combo.score(features(e["signals"])).max() > combo.threshold, e["failed"]) for e in held_out]
+    assert sum(a for a, f in peaks if f) >= 18 and sum(a for a, f in peaks if not f) <= 6
+    combo.save(tmp_path / "m.json")
+    assert Combination.load(tmp_path / "m.json") == combo
+    cfg = config()
+    monitor = FailureMonitor(cfg, combination=combo)
+    failing = held_out[0]["signals"]
+    with caplog.at_level(logging.WARNING):
+        for row in failing:  # replay the signals through the scoring path
+            monitor.signals.append(row[None])
+            monitor.step += 1
+            monitor._score(1)
+    assert bool(monitor.alarm[0]) and sum("failure monitor: alarm" in r.message for r in caplog.records) == 1
+    with pytest.raises(ValueError, match="failed and successful"):
+        fit_combination([e for e in held_out if e["failed"]])

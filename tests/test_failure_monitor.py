@@ -116,3 +116,52 @@ def test_the_combination_separates_what_it_was_fitted_on_and_alarms_once(tmp_pat
     assert bool(monitor.alarm[0]) and sum("failure monitor: alarm" in r.message for r in caplog.records) == 1
     with pytest.raises(ValueError, match="failed and successful"):
         fit_combination([e for e in held_out if e["failed"]])
+
+
+# ------------------------------------------------------------------------------ evaluation
+from lerobot_policy_viper.stability.failure_eval import auroc, elapsed_threshold, evaluate, failure_step  # noqa: E402
+
+
+def test_failure_step_is_where_the_stage_reward_stopped_rising():
+    assert failure_step([0, 1, 1, 2, 2, 2, 1, 2], success=False) == 4  # last rise at step 3
+    assert failure_step([0, 0, 0], success=False) == 0
+    assert failure_step([0, 1, 4], success=True) is None
+
+
+def test_auroc_is_the_rank_statistic():
+    assert auroc([0.9, 0.8, 0.1, 0.2], [True, True, False, False]) == 1.0
+    assert auroc([0.1, 0.2, 0.9, 0.8], [True, True, False, False]) == 0.0
+    assert auroc([0.5, 0.5], [True, False]) == 0.5
+    assert auroc([0.3, 0.4], [True, True]) is None
+
+
+def synthetic_rows(rng, seeds):
+    """Episodes of 400 steps (failures) or 150-250 (successes); failures' forecast error rises after step 100."""
+    rows = []
+    for seed in seeds:
+        failed = seed % 3 == 0
+        steps = 400 if failed else int(rng.integers(150, 250))
+        plan_steps = list(range(steps))
+        sig = rng.normal(0.1, 0.02, (steps, len(SIGNALS)))
+        sig[:, SIGNALS.index("elapsed")] = np.arange(steps) / 400
+        if failed:
+            sig[100:, 0] += 0.5
+        rows.append({"task": "T", "label": "x", "kind": "none", "seed": seed, "success": not failed, "steps": steps,
+                     "failure_step": 160 if failed else None, "plan_steps": plan_steps, "signals": sig.tolist()})
+    return rows
+
+
+def test_evaluate_scores_held_out_seeds_against_the_elapsed_and_random_rules():
+    rng = np.random.default_rng(0)
+    rows = synthetic_rows(rng, range(60))
+    result = evaluate(rows, train_seeds=set(range(30)), target=0.1, grid=range(0, 400, 50))
+    assert result["train_episodes"] == 30 and result["test_episodes"] == 30
+    curve = result["auroc_by_step"]["combination"]
+    assert curve[0] is not None and curve[0] < 0.8 and curve[150] > 0.95  # nothing to see before step 100
+    assert result["auroc_by_step"]["plan_disagreement"][150] < 0.8  # noise alone does not separate
+    rules = result["rules"]
+    assert rules["combination"]["recall"] >= 0.9 and rules["combination"]["false_alarm_rate"] <= 0.25
+    assert rules["combination"]["median_lead_steps"] > 0  # warned before the failure step (160)
+    elapsed = next(v for k, v in rules.items() if k.startswith("elapsed"))
+    assert elapsed["median_lead_steps"] < 0 or elapsed["median_lead_steps"] < rules["combination"]["median_lead_steps"]
+    assert elapsed_threshold(rows, 0.1) <= 250 and rules["random"]["failures"] == 10

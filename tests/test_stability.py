@@ -455,3 +455,26 @@ def test_monitor_cli_records_episodes_and_reports(trained, tmp_path):
     assert "| 100 | " in text  # the elapsed-time baseline
     assert "## What shared the machine\n\n- 4 episodes: nothing else running" in text
     assert (dest / "monitor_roc.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.slow
+def test_failure_cli_records_signals_and_failure_steps_and_reports(trained, tmp_path):
+    """A 3-step model never succeeds: the episodes are recorded with their signals and failure
+    steps, and the report says why the task was not scored instead of inventing a monitor."""
+    ckpt, data = trained
+    results, dest = tmp_path / "episodes.jsonl", tmp_path / "failure"
+    run([BIN / "viper-stability", "failure", "--checkpoint", f"TransferCube-v0:tiny={ckpt}",
+         "--dataset", f"TransferCube-v0={data}", "--kinds", "none", "push", "--seeds", "2", "--step", "10",
+         "--steps", "30", "--results", results, "--dest", dest])
+    rows = [json.loads(line) for line in results.read_text().splitlines()]
+    assert [(r["label"], r["kind"], r["seed"]) for r in rows] == [
+        ("tiny", k, s) for k in ("none", "push") for s in (100000, 100001)]
+    for r in rows:
+        assert len(r["signals"]) == len(r["plan_steps"]) == 30 and len(r["signals"][0]) == 5
+        assert not r["success"] and 0 <= r["failure_step"] <= 30
+    text = (dest / "README.md").read_text()
+    assert "Not scored: fit_combination needs failed and successful episodes." in text
+    assert "nothing else running" in text
+    proc = run([BIN / "viper-stability", "failure", "--checkpoint", "TransferCube-v0=x", "--dataset",
+                f"TransferCube-v0={data}", "--results", results], check=False)
+    assert proc.returncode == 2 and "TASK:LABEL=PATH" in proc.stderr

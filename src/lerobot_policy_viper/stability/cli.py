@@ -6,6 +6,8 @@
     viper-stability suite --checkpoint TransferCube-v0=CKPT --dataset TransferCube-v0=DATA [--checkpoint ...] \
         [--early-checkpoint TransferCube-v0=CKPT50 --policies trained early noise] --seeds 10 --mu 1 5
     viper-stability monitor --checkpoint CKPT --task TransferCube-v0 --dataset DATA --seeds 25
+    viper-stability failure --checkpoint StackCube-v0:trained=CKPT [--checkpoint StackCube-v0:early=CKPT50 ...] \
+        --dataset StackCube-v0=DATA --seeds 40 --kinds none push
 
 Perturbations: push:STEP:OBJECT:DX,DY,DZ | joints:STEP:ARM:RADIANS[,..6] | gripper:STEP:ARM:DURATION.
 """
@@ -24,6 +26,8 @@ from .analysis import ALIGNMENTS, KINDS, Perturbation, analyse
 from .lyapunov import PAIRINGS
 from .layers import layer_pca_figure
 from .plots import plot_stability
+from .failure_eval import record as record_failures
+from .failure_eval import write_report as failure_report
 from .monitor_eval import record_episodes
 from .monitor_eval import write_report as monitor_report
 from .suite import POLICIES, held_out_seeds, run_suite, write_report
@@ -78,6 +82,18 @@ def parser() -> argparse.ArgumentParser:
     mo.add_argument("--dest", type=Path, default=Path("benchmarks/results/stability_monitor"))
     mo.add_argument("--report-only", action="store_true")
     mo.add_argument("--note", default="nothing else running")
+    fa = sub.add_parser("failure", help="the failure monitor: fitted on training seeds, AUROC and lead on held-out ones")
+    fa.add_argument("--checkpoint", action="append", default=[], help="TASK:LABEL=PATH (repeat: tasks and checkpoints)")
+    fa.add_argument("--dataset", action="append", default=[], help="TASK=PATH (the recording of that task's data)")
+    fa.add_argument("--kinds", nargs="+", choices=("none", *KINDS), default=["none", "push"])
+    fa.add_argument("--seeds", type=int, default=40, help="seeds 100000.. per checkpoint and kind (half fit, half score)")
+    fa.add_argument("--step", type=int, default=120, help="step of the perturbation")
+    fa.add_argument("--steps", type=int, default=EPISODE_STEPS, help="episode length")
+    fa.add_argument("--false-alarms", type=float, default=0.1, help="target false-alarm rate on the training seeds")
+    fa.add_argument("--results", type=Path, default=Path("outputs/failure_monitor/episodes.jsonl"))
+    fa.add_argument("--dest", type=Path, default=Path("benchmarks/results/failure_monitor"))
+    fa.add_argument("--report-only", action="store_true")
+    fa.add_argument("--note", default="nothing else running")
     lay = sub.add_parser("layers", help="PCA of every layer's predicted proprio trajectory (Fig. 4)")
     lay.add_argument("--checkpoint", required=True)
     lay.add_argument("--dataset", required=True)
@@ -127,6 +143,26 @@ def monitor(args) -> int:
     return 0
 
 
+def failure(args) -> int:
+    if not args.report_only:
+        datasets = _per_task(args.dataset, "--dataset")
+        for spec in args.checkpoint:
+            where, sep, path = spec.partition("=")
+            task, colon, label = where.partition(":")
+            if not sep or not colon or not path:
+                raise ValueError(f"--checkpoint takes TASK:LABEL=PATH, got {spec!r}.")
+            get_task(task)
+            if task not in datasets:
+                raise ValueError(f"--checkpoint {spec}: no --dataset {task}=PATH.")
+            record_failures(path, task, datasets[task], held_out_seeds(args.seeds), args.kinds, args.step,
+                            args.results, label, max_steps=args.steps, note=args.note,
+                            log=lambda line: print(line, flush=True))
+    command, machine = _provenance()
+    for path in failure_report(args.results, args.dest, target=args.false_alarms, command=command, machine=machine):
+        print(f"wrote {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
@@ -137,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
             return suite(args)
         if args.command == "monitor":
             return monitor(args)
+        if args.command == "failure":
+            return failure(args)
         perturbations = [Perturbation.parse(t) for t in args.perturb]
         reports = []
         for ckpt in args.checkpoint:

@@ -43,6 +43,7 @@ class Episode:
     steps: int
     max_reward: float
     ms_per_action: list[float] = field(default_factory=list)  # preprocess + select_action + postprocess
+    rewards: list[float] = field(default_factory=list)  # the task's reward (its stage) after each step
 
 
 # Hooks (all optional):
@@ -77,6 +78,7 @@ def run_episode(policy, preprocessor, postprocessor, env: AlohaTaskEnv, seed: in
             command = override(t, command)
         obs, reward, terminated, truncated, info = env.step(command)
         result.steps, result.max_reward = t + 1, max(result.max_reward, float(reward))
+        result.rewards.append(float(reward))
         if info["is_success"]:
             result.success = True
             break

@@ -1,0 +1,224 @@
+"""Does the failure monitor warn before an episode fails? Record episodes with its signals, label
+when each failure became certain, fit the combination on training seeds and score it on
+held-out seeds against the elapsed-time rule and a random rule.
+
+Failure step (`failure_step`): a failed episode's stage reward stops rising at some step and never
+rises again (the task's reward is its stage: grasped, lifted, placed, ...); from the step after
+that last rise the episode stalls until the step limit. That step, not the step limit, is what a
+warning must precede: lead = failure step - alarm step (positive: warned before it stalled).
+
+Scores, on held-out episodes only:
+- AUROC at step t of "this episode will fail", among the episodes still running at t, for the
+  combination's score and for each signal's running maximum alone, and for the elapsed rule
+  (whose score, t itself, is the same for every running episode: its AUROC at a fixed t is 0.5;
+  it separates only through which episodes are still running, which is why it is scored as a rule);
+- at the threshold fitted for `false_alarm_target` false alarms on the training seeds: the
+  held-out false-alarm rate, recall and median lead; the same for the elapsed rule (alarm at the
+  step T that gives the target on the training seeds) and a random rule (alarm at a uniformly
+  random re-plan with the probability that gives the target).
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+from lerobot.processor import NormalizerProcessorStep
+from lerobot.utils.constants import ACTION
+
+from ..tasks.closed_loop import make_env, run_episode
+from ..tasks.constants import EPISODE_STEPS
+from ..tasks.recording import Recording
+from .analysis import load_viper
+from .failure_monitor import SIGNALS, Combination, FailureMonitor, action_range, features, fit_combination
+from .suite import perturbation
+
+
+def failure_step(rewards: list[float], success: bool) -> int | None:
+    """The step after the last rise of the stage reward of a failed episode (0 if it never rose);
+    None for a success."""
+    if success:
+        return None
+    best, last_rise = 0.0, -1
+    for t, r in enumerate(rewards):
+        if r > best:
+            best, last_rise = r, t
+    return last_rise + 1
+
+
+def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], perturb_step: int, results: Path,
+           label: str, max_steps: int = EPISODE_STEPS, note: str = "", log=print) -> Path:
+    """Episodes of `checkpoint` with the failure monitor's signals, one JSONL row each, for every
+    (label, kind, seed) not yet in `results`; kind "none" is unperturbed."""
+    done = set()
+    if results.is_file():
+        done = {(r["label"], r["kind"], r["seed"]) for r in map(json.loads, results.read_text().splitlines())}
+    policy, pre, post = load_viper(checkpoint)
+    stats = next(s for s in pre.steps if isinstance(s, NormalizerProcessorStep)).stats
+    has_range = {"min", "max", "mean", "std"} <= set(stats.get(ACTION, {}))
+    low, high = action_range({ACTION: stats[ACTION]}, ACTION) if has_range else (None, None)
+    policy.monitor = FailureMonitor(policy.config, low, high, episode_steps=max_steps)
+    env = make_env(task, policy.config.input_features, Recording.read(dataset))
+    results.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        for kind in kinds:
+            for seed in seeds:
+                if (label, kind, seed) in done:
+                    continue
+                p = None if kind == "none" else perturbation(kind, perturb_step)
+                ep = run_episode(policy, pre, post, env, seed, max_steps,
+                                 perturb=(lambda t, e: p.apply(e) if p and t == p.step else False),
+                                 override=(lambda t, a: p.override(t, a) if p else a))
+                monitor = policy.monitor
+                row = {"task": task, "label": label, "kind": kind, "seed": seed, "success": ep.success,
+                       "steps": ep.steps, "failure_step": failure_step(ep.rewards, ep.success),
+                       "max_reward": ep.max_reward, "perturb_step": None if p is None else perturb_step,
+                       "plan_steps": [int(s) for s in range(0, ep.steps, policy.config.n_action_steps)][:len(monitor.signals)],
+                       "signals": np.round(monitor.episode_signals(), 6).tolist(), "checkpoint": str(checkpoint),
+                       "note": note}
+                with open(results, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+                log(f"{label} {kind} seed {seed}: success={ep.success} steps={ep.steps} failure_step={row['failure_step']}")
+    finally:
+        env.close()
+    return results
+
+
+def auroc(scores: np.ndarray, failed: np.ndarray) -> float | None:
+    """Area under the ROC curve (the rank statistic; ties count half); None without both classes."""
+    scores, failed = np.asarray(scores, dtype=float), np.asarray(failed, dtype=bool)
+    pos, neg = scores[failed], scores[~failed]
+    if not len(pos) or not len(neg):
+        return None
+    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
+    return float(greater / (len(pos) * len(neg)))
+
+
+def _score_until(row: dict, combo: Combination | None, t: int, signal: int | None = None) -> float:
+    """The score at the last re-plan at or before step t: the combination's, or one signal's running max."""
+    steps = np.asarray(row["plan_steps"])
+    n = int((steps <= t).sum())
+    sig = np.asarray(row["signals"])[:max(n, 1)]
+    if signal is not None:
+        return float(sig[:, signal].max())
+    return float(combo.score(features(sig))[-1])
+
+
+def _alarm_step(row: dict, combo: Combination) -> int | None:
+    scores = combo.score(features(np.asarray(row["signals"])))
+    over = np.flatnonzero(scores > combo.threshold)
+    return int(row["plan_steps"][over[0]]) if len(over) else None
+
+
+def _rule_summary(rows: list[dict], alarm_steps: list[int | None]) -> dict:
+    fails = [(r, a) for r, a in zip(rows, alarm_steps, strict=True) if not r["success"]]
+    succ = [a for r, a in zip(rows, alarm_steps, strict=True) if r["success"]]
+    leads = [r["failure_step"] - a for r, a in fails if a is not None]
+    return {"false_alarm_rate": round(sum(a is not None for a in succ) / len(succ), 3) if succ else None,
+            "recall": round(sum(a is not None for _, a in fails) / len(fails), 3) if fails else None,
+            "recall_before_failure_step": round(sum(x > 0 for x in leads) / len(fails), 3) if fails else None,
+            "median_lead_steps": float(np.median(leads)) if leads else None,
+            "failures": len(fails), "successes": len(succ)}
+
+
+def elapsed_threshold(rows: list[dict], target: float) -> int:
+    """The smallest step T at which at most `target` of the successes are still running."""
+    lengths = sorted(r["steps"] for r in rows if r["success"])
+    for t in range(0, EPISODE_STEPS + 1, 5):
+        if sum(n > t for n in lengths) <= target * len(lengths):
+            return t
+    return EPISODE_STEPS
+
+
+def evaluate(rows: list[dict], train_seeds: set[int], target: float = 0.1, grid: range = range(0, EPISODE_STEPS, 25),
+             rng_seed: int = 0) -> dict:
+    """Fit on rows of `train_seeds`, score on the others (see the module docstring)."""
+    train = [r for r in rows if r["seed"] in train_seeds]
+    test = [r for r in rows if r["seed"] not in train_seeds]
+    combo = fit_combination([{"signals": np.asarray(r["signals"]), "failed": not r["success"]} for r in train], target)
+    curves = {"combination": {}} | {name: {} for name in SIGNALS if name != "elapsed"}
+    for t in grid:
+        running = [r for r in test if r["steps"] > t]
+        failed = np.array([not r["success"] for r in running])
+        curves["combination"][t] = auroc([_score_until(r, combo, t) for r in running], failed)
+        for i, name in enumerate(SIGNALS):
+            if name != "elapsed":
+                curves[name][t] = auroc([_score_until(r, None, t, i) for r in running], failed)
+    t_elapsed = elapsed_threshold(train, target)
+    rng = np.random.default_rng(rng_seed)
+    replans = np.mean([len(r["plan_steps"]) for r in train if r["success"]])
+    p = 1 - (1 - target) ** (1 / max(replans, 1))  # per re-plan, so that `target` of successes alarm
+
+    def random_alarm(r):
+        hits = np.flatnonzero(rng.random(len(r["plan_steps"])) < p)
+        return int(r["plan_steps"][hits[0]]) if len(hits) else None
+
+    return {
+        "train_episodes": len(train), "test_episodes": len(test), "combination": combo,
+        "auroc_by_step": curves,
+        "rules": {"combination": _rule_summary(test, [_alarm_step(r, combo) for r in test]),
+                  f"elapsed (step {t_elapsed})": _rule_summary(test, [t_elapsed if r["steps"] > t_elapsed else None
+                                                                      for r in test]),
+                  "random": _rule_summary(test, [random_alarm(r) for r in test])},
+    }
+
+
+def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target: float = 0.1, command: str = "",
+                 machine: str = "") -> list[Path]:
+    """Per task: the combination fitted on the first `train_fraction` of its seeds (saved as
+    `failure_monitor_<task>.json`, loadable by `Combination.load`), its scores on the rest, a table
+    and a plot of AUROC against the step (`README.md`, `failure_auroc.png`)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in Path(results).read_text().splitlines()]
+    dest.mkdir(parents=True, exist_ok=True)
+    tasks = sorted({r["task"] for r in rows})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)
+    lines = ["# Failure monitor: does it warn before an episode fails?", "",
+             f"Command: `{command}`; machine: {machine}; episodes: {len(rows)} ({Path(results).name}).", "",
+             "Per task the combination is fitted on the first half of the seeds and scored on the other half (held out); "
+             f"alarm threshold at {int(100 * target)}% false alarms on the training seeds. Lead = failure step "
+             "(after the stage reward's last rise) - alarm step.", ""]
+    written = []
+    for ax, task in zip(axes[0], tasks, strict=True):
+        task_rows = [r for r in rows if r["task"] == task]
+        seeds = sorted({r["seed"] for r in task_rows})
+        train = set(seeds[: max(1, int(len(seeds) * train_fraction))])
+        try:
+            result = evaluate(task_rows, train, target)
+        except ValueError as err:
+            lines += [f"## {task}", "", f"Not scored: {err}", ""]
+            continue
+        result["combination"].save(dest / f"failure_monitor_{task}.json")
+        written.append(dest / f"failure_monitor_{task}.json")
+        lines += [f"## {task}", "", f"{result['train_episodes']} training episodes, {result['test_episodes']} held out "
+                  f"({sum(not r['success'] for r in task_rows if r['seed'] not in train)} failures); checkpoints: "
+                  f"{', '.join(sorted({r['label'] for r in task_rows}))}.", "",
+                  "| rule | false alarms (held out) | recall | alarm before the failure step | median lead (steps) |",
+                  "|---|---|---|---|---|"]
+        for name, s in result["rules"].items():
+            lines.append(f"| {name} | {s['false_alarm_rate']} | {s['recall']} | {s['recall_before_failure_step']} | "
+                         f"{s['median_lead_steps']} |")
+        curves = result["auroc_by_step"]
+        steps = list(next(iter(curves.values())))
+        lines += ["", "AUROC of \"this episode will fail\" among the episodes still running at step t:", "",
+                  "| signal | " + " | ".join(str(t) for t in steps) + " |", "|---|" + "---|" * len(steps)]
+        for name, curve in curves.items():
+            lines.append(f"| {name} | " + " | ".join("-" if v is None else f"{v:.2f}" for v in curve.values()) + " |")
+            ax.plot(steps, [np.nan if v is None else v for v in curve.values()], label=name,
+                    linewidth=2.5 if name == "combination" else 1.2)
+        ax.axhline(0.5, color="grey", linestyle=":", linewidth=1)
+        ax.set_title(task)
+        ax.set_xlabel("step")
+        ax.set_ylim(0, 1)
+        lines.append("")
+    axes[0][0].set_ylabel("AUROC (held-out episodes running at t)")
+    axes[0][-1].legend(fontsize="x-small")
+    fig.tight_layout()
+    fig.savefig(dest / "failure_auroc.png", dpi=110)
+    notes = sorted({r.get("note") or "not recorded" for r in rows})
+    lines += ["## What shared the machine", "", *[f"- {n}" for n in notes], ""]
+    (dest / "README.md").write_text("\n".join(lines))
+    return [dest / "README.md", dest / "failure_auroc.png", *written]

@@ -2,6 +2,7 @@
 localhost, with a real checkpoint from a small `lerobot-train` run on a 6-joint, two-camera
 (96x128 front, 72x96 wrist) dataset, driven through the plugin's mock robot."""
 
+import logging
 import socket
 import threading
 import time
@@ -26,7 +27,7 @@ from lerobot.robots.utils import make_robot_from_config  # noqa: E402
 from lerobot.transport import services_pb2  # noqa: E402
 
 from lerobot_policy_viper.deploy import ViperMockConfig  # noqa: E402
-from lerobot_policy_viper.deploy.policy_server import ViperPolicyServer, start  # noqa: E402
+from lerobot_policy_viper.deploy.policy_server import ViperPolicyServer, ViperPolicyServerConfig, start  # noqa: E402
 from lerobot_policy_viper.modeling_viper import ViperPolicy  # noqa: E402
 from lerobot_policy_viper.testing import make_synthetic_dataset  # noqa: E402
 
@@ -64,9 +65,9 @@ def robot():
     return r
 
 
-def serve_checkpoint(checkpoint, robot_) -> ViperPolicyServer:
+def serve_checkpoint(checkpoint, robot_, **flags) -> ViperPolicyServer:
     """A ViperPolicyServer with the checkpoint loaded through its own SendPolicyInstructions."""
-    server = ViperPolicyServer(PolicyServerConfig(host="127.0.0.1", port=free_port(), fps=30))
+    server = ViperPolicyServer(ViperPolicyServerConfig(host="127.0.0.1", port=free_port(), fps=30, **flags))
     server.Ready(services_pb2.Empty(), Context())
     import pickle
 
@@ -130,6 +131,37 @@ def test_server_holds_unobserved_steps(checkpoint):
     dense = sync_chunks(checkpoint, held)
     for s, chunk in zip(sent, served, strict=True):
         torch.testing.assert_close(chunk, dense[s], rtol=0, atol=0, msg=f"step {s}")
+
+
+def test_server_serves_an_onnx_export_with_the_same_chunks(checkpoint, tmp_path):
+    """viper-export's folder, served unchanged: ONNX Runtime plans the chunks PyTorch plans."""
+    from lerobot_policy_viper.export.onnx_export import export_onnx
+
+    export_onnx(checkpoint, tmp_path / "onnx")
+    observations = mock_observations(6)
+    torch_server, onnx_server = serve_checkpoint(checkpoint, robot()), serve_checkpoint(tmp_path / "onnx", robot())
+    assert onnx_server.policy.onnx_model is not None and torch_server.policy.onnx_model is None
+    for step, raw in enumerate(observations):
+        a, b = server_chunk(torch_server, raw, step), server_chunk(onnx_server, raw, step)
+        assert (a - b).abs().max().item() < 1e-4, step  # unnormalised joint targets
+
+
+def test_server_failure_monitor_is_off_by_default_and_raises_its_flag(checkpoint, tmp_path, caplog):
+    from lerobot_policy_viper.stability.failure_monitor import SIGNALS, Combination, FailureMonitor
+
+    observations = mock_observations(3)
+    plain = serve_checkpoint(checkpoint, robot())
+    server_chunk(plain, observations[0], 0)
+    assert plain.policy.monitor is None and plain.failure_alarm is False
+    n = 2 * len(SIGNALS) + 1  # a combination whose score is 0.5 everywhere: above a 0.4 threshold
+    Combination([0.0] * n, [0.0] * n, [1.0] * n, threshold=0.4, false_alarm_target=0.1).save(tmp_path / "m.json")
+    watched = serve_checkpoint(checkpoint, robot(), failure_monitor=str(tmp_path / "m.json"))
+    assert isinstance(watched.policy.monitor, FailureMonitor) and watched.failure_alarm is False
+    with caplog.at_level(logging.WARNING):
+        server_chunk(watched, observations[0], 0)
+    assert watched.failure_alarm is True and any("failure monitor: alarm at step 0" in r.message for r in caplog.records)
+    watched._reset_server()
+    assert watched.failure_alarm is False
 
 
 def test_robot_client_drives_a_viper_server_end_to_end(checkpoint):

@@ -478,3 +478,25 @@ def test_failure_cli_records_signals_and_failure_steps_and_reports(trained, tmp_
     proc = run([BIN / "viper-stability", "failure", "--checkpoint", "TransferCube-v0=x", "--dataset",
                 f"TransferCube-v0={data}", "--results", results], check=False)
     assert proc.returncode == 2 and "TASK:LABEL=PATH" in proc.stderr
+
+
+@pytest.mark.slow
+def test_closed_loop_reports_the_failure_monitors_first_alarm(trained, tmp_path):
+    from lerobot_policy_viper.stability.analysis import load_viper
+    from lerobot_policy_viper.stability.failure_monitor import SIGNALS, Combination, attach
+    from lerobot_policy_viper.tasks.closed_loop import make_env, run_episode
+    from lerobot_policy_viper.tasks.recording import Recording
+
+    ckpt, data = trained
+    policy, pre, post = load_viper(ckpt)
+    env = make_env("TransferCube-v0", policy.config.input_features, Recording.read(data))
+    assert run_episode(policy, pre, post, env, seed=100000, max_steps=5).alarm_step is None  # no monitor
+    n = 2 * len(SIGNALS) + 1
+    # weight on `elapsed` only: the score passes 0.5 once elapsed > 0 (from the second re-plan on)
+    weights = [0.0] * n
+    weights[SIGNALS.index("elapsed")] = 50.0
+    monitor = attach(policy, pre, Combination(weights, [0.0] * n, [1.0] * n, 0.5, 0.1))
+    assert monitor.low is not None  # the action range came from the checkpoint's statistics
+    ep = run_episode(policy, pre, post, env, seed=100000, max_steps=5)
+    env.close()
+    assert ep.alarm_step == 1 and len(ep.rewards) == 5

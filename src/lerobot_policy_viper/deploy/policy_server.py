@@ -19,12 +19,17 @@ timestep of the observation it runs inference on. A step the client did not send
 latest observation before it (zero-order hold, `StepHistory`). With a client that sends every
 step (`--chunk_size_threshold=1.0`) nothing is held and the plans equal the synchronous loop's.
 Other policy types are served exactly as LeRobot's server serves them.
+
+Failure monitor (off by default): `--failure_monitor=<failure_monitor_<task>.json>` (a combination
+fitted by `viper-stability failure`) attaches `stability.failure_monitor.FailureMonitor` to the
+served Viper policy; it logs one warning line when it raises its alarm, and `failure_alarm` is the
+flag a caller of this server object reads (reset with the policy when a client connects).
 """
 
 import logging
 import threading
 from concurrent import futures
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pprint import pformat
 
 import draccus
@@ -39,6 +44,14 @@ from lerobot.async_inference.configs import PolicyServerConfig  # noqa: E402
 from lerobot.async_inference.helpers import TimedObservation, raw_observation_to_observation  # noqa: E402
 from lerobot.async_inference.policy_server import PolicyServer  # noqa: E402
 from lerobot.transport import services_pb2_grpc  # noqa: E402
+
+
+@dataclass
+class ViperPolicyServerConfig(PolicyServerConfig):
+    """LeRobot's server flags, and Viper's failure monitor."""
+
+    failure_monitor: str | None = field(
+        default=None, metadata={"help": "a fitted failure monitor (failure_monitor_<task>.json); off when unset"})
 
 
 class ViperPolicyServer(PolicyServer):
@@ -60,6 +73,23 @@ class ViperPolicyServer(PolicyServer):
         if self.serves_viper:
             with self._policy_lock:
                 self.policy.reset()
+
+    def SendPolicyInstructions(self, request, context):  # noqa: N802  (LeRobot's gRPC method name)
+        reply = super().SendPolicyInstructions(request, context)
+        path = getattr(self.config, "failure_monitor", None)
+        if path and self.serves_viper:
+            from ..stability.failure_monitor import attach
+
+            attach(self.policy, self.preprocessor, path)
+            self.logger.info(f"Viper failure monitor on ({path})")
+        return reply
+
+    @property
+    def failure_alarm(self) -> bool:
+        """Whether the failure monitor has raised its alarm since the client connected (False when off)."""
+        monitor = getattr(self.policy, "monitor", None)
+        alarm = getattr(monitor, "alarm", False) if monitor is not None else False
+        return bool(alarm is not False and alarm.any()) if hasattr(alarm, "any") else bool(alarm)
 
     def _enqueue_observation(self, obs: TimedObservation) -> bool:
         if self.serves_viper:
@@ -100,7 +130,7 @@ def start(config: PolicyServerConfig, max_workers: int = 4) -> tuple[ViperPolicy
 
 
 @draccus.wrap()
-def serve(cfg: PolicyServerConfig) -> None:
+def serve(cfg: ViperPolicyServerConfig) -> None:
     """`viper-policy-server`: LeRobot's policy server command line, serving Viper too."""
     logging.info(pformat(asdict(cfg)))
     _, server = start(cfg)

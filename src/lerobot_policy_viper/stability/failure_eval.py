@@ -22,14 +22,12 @@ import json
 from pathlib import Path
 
 import numpy as np
-from lerobot.processor import NormalizerProcessorStep
-from lerobot.utils.constants import ACTION
 
 from ..tasks.closed_loop import make_env, run_episode
 from ..tasks.constants import EPISODE_STEPS
 from ..tasks.recording import Recording
 from .analysis import load_viper
-from .failure_monitor import SIGNALS, Combination, FailureMonitor, action_range, features, fit_combination
+from .failure_monitor import SIGNALS, Combination, attach, features, fit_combination
 from .suite import perturbation
 
 
@@ -53,10 +51,7 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
     if results.is_file():
         done = {(r["label"], r["kind"], r["seed"]) for r in map(json.loads, results.read_text().splitlines())}
     policy, pre, post = load_viper(checkpoint)
-    stats = next(s for s in pre.steps if isinstance(s, NormalizerProcessorStep)).stats
-    has_range = {"min", "max", "mean", "std"} <= set(stats.get(ACTION, {}))
-    low, high = action_range({ACTION: stats[ACTION]}, ACTION) if has_range else (None, None)
-    policy.monitor = FailureMonitor(policy.config, low, high, episode_steps=max_steps)
+    attach(policy, pre, None, episode_steps=max_steps)
     env = make_env(task, policy.config.input_features, Recording.read(dataset))
     results.parent.mkdir(parents=True, exist_ok=True)
     try:

@@ -222,3 +222,18 @@ def action_range(stats: dict, key: str = "action") -> tuple[np.ndarray, np.ndarr
     s = {k: np.asarray(v, dtype=float) for k, v in stats[key].items()}
     std = np.where(s["std"] > 0, s["std"], 1.0)
     return (s["min"] - s["mean"]) / std, (s["max"] - s["mean"]) / std
+
+
+def attach(policy, preprocessor, combination: Path | Combination | None, **kwargs) -> FailureMonitor:
+    """A `FailureMonitor` on `policy` (its `monitor`), with the demonstrations' action range from the
+    preprocessor's normalisation statistics and the fitted combination (a path or a Combination)."""
+    from lerobot.processor import NormalizerProcessorStep
+    from lerobot.utils.constants import ACTION
+
+    if isinstance(combination, str | Path):
+        combination = Combination.load(combination)
+    steps = [s for s in getattr(preprocessor, "steps", []) if isinstance(s, NormalizerProcessorStep)]
+    stats = steps[0].stats.get(ACTION, {}) if steps else {}
+    low, high = action_range({ACTION: stats}, ACTION) if {"min", "max", "mean", "std"} <= set(stats) else (None, None)
+    policy.monitor = FailureMonitor(policy.config, low, high, combination, **kwargs)
+    return policy.monitor

@@ -44,6 +44,7 @@ class Episode:
     max_reward: float
     ms_per_action: list[float] = field(default_factory=list)  # preprocess + select_action + postprocess
     rewards: list[float] = field(default_factory=list)  # the task's reward (its stage) after each step
+    alarm_step: int | None = None  # the first step at which the policy's monitor raised its alarm (env 0)
 
 
 # Hooks (all optional):
@@ -53,6 +54,12 @@ class Episode:
 Perturb = Callable[[int, AlohaTaskEnv], bool]
 OnAction = Callable[[int, dict, torch.Tensor], None]
 Override = Callable[[int, np.ndarray], np.ndarray]
+
+
+def _alarm(policy) -> bool:
+    """Whether the policy's monitor (if any, and if it raises alarms) has raised one for env 0."""
+    alarm = getattr(getattr(policy, "monitor", None), "alarm", False)
+    return bool(np.asarray(alarm).reshape(-1)[0]) if np.size(alarm) else False
 
 
 def run_episode(policy, preprocessor, postprocessor, env: AlohaTaskEnv, seed: int, max_steps: int = EPISODE_STEPS,
@@ -72,6 +79,8 @@ def run_episode(policy, preprocessor, postprocessor, env: AlohaTaskEnv, seed: in
             action = policy.select_action(batch)
         if on_action is not None:
             on_action(t, batch, action)
+        if result.alarm_step is None and _alarm(policy):
+            result.alarm_step = t
         command = postprocessor(action)[0].numpy()
         result.ms_per_action.append(1000 * (time.perf_counter() - start))
         if override is not None:

@@ -24,6 +24,8 @@ first (warm-up) is reported. All Viper variants hold the same weights. Variants:
     onnx          shipped, exported by `viper-export` and run by ONNX Runtime (`--policy.runtime=onnx`;
                   the export time is reported apart, and the largest action difference from shipped
                   over the timed calls)
+    monitor       shipped, with the failure monitor attached (`stability.failure_monitor`: its signals
+                  and a combination's score at every re-plan; the cost does not depend on the weights)
     act           LeRobot's ACT with `n_action_steps=1` (one query per step)
 
 Usage:
@@ -49,13 +51,13 @@ from lerobot_policy_viper.bench.workloads import PRESETS, make, observation
 from lerobot_policy_viper.bench.machine import machine
 
 VARIANTS = ("shipped", "nchw", "mha_fastpath", "eval_walk", "before", "compile", "token_pool2", "fuse_bn",
-            "fx_inference", "onnx", "act")
+            "fx_inference", "onnx", "monitor", "act")
 IMAGE_ONLY = ("nchw", "token_pool2", "fuse_bn", "fx_inference")
 SDPA_ATTENTION = modeling_viper.sdpa_attention
 # the inference changes each Viper variant undoes
 UNDONE = {"shipped": set(), "nchw": {"nchw"}, "mha_fastpath": {"mha_fastpath"}, "eval_walk": {"eval_walk"},
           "before": {"nchw", "mha_fastpath", "eval_walk"}, "compile": set(), "token_pool2": set(), "fuse_bn": set(),
-          "fx_inference": set(), "onnx": set()}
+          "fx_inference": set(), "onnx": set(), "monitor": set()}
 
 
 def build(preset: str, variant: str):
@@ -71,6 +73,12 @@ def build(preset: str, variant: str):
     policy = make("viper", image, viper_kw, model_variant)
     if "eval_walk" in undone:
         policy._inference_mode = policy.eval  # what observe / plan / select_action called before
+    if variant == "monitor":
+        from lerobot_policy_viper.stability.failure_monitor import SIGNALS, Combination, FailureMonitor
+
+        n, a = 2 * len(SIGNALS) + 1, policy.config.action_feature.shape[0]
+        combo = Combination([0.1] * n, [0.0] * n, [1.0] * n, threshold=2.0, false_alarm_target=0.1)  # never fires
+        policy.monitor = FailureMonitor(policy.config, -torch.ones(a), torch.ones(a), combo)
     return policy.eval(), undone
 
 

@@ -31,6 +31,7 @@ SCRIPTS = {  # folder -> the script (or command) that writes it
     "import": "benchmarks/bench_import.py",
     "inference": "benchmarks/bench_inference.py",
     "onnx_parity": "benchmarks/onnx_parity.py",
+    "onnx_profile": "benchmarks/profile_onnx.py",
     "policy": "benchmarks/bench_policy.py",
     "profile": "benchmarks/profile_policy.py",
     "real_robot": "benchmarks/bench_real_robot.py",

@@ -31,6 +31,7 @@ def written(path) -> dict:
     ("profile_policy", ["--presets", "state", "--variants", "fp32", "--train-repeats", "1", "--infer-steps", "1",
                         "--note", "smoke test"]),
     ("bench_import", ["--repeats", "1", "--note", "smoke test"]),
+    ("profile_onnx", ["--presets", "state", "--calls", "1", "--note", "smoke test"]),
 ])
 def test_a_benchmark_script_runs_at_toy_size_and_records_its_results(tmp_path, name, args):
     out = tmp_path / ("out.jsonl" if name == "bench_import" else "out.json")

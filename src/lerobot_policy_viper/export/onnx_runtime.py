@@ -49,6 +49,9 @@ class OnnxViperModel:
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or torch.get_num_threads()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # Two sessions (encoder, planner) run one after the other: threads spinning in one
+        # session's pool after its run would take the cores the other one needs.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
 
         def session(name):
             return ort.InferenceSession(str(folder / name), options, providers=["CPUExecutionProvider"])

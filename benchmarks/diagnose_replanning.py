@@ -162,10 +162,17 @@ def normalisation_report(policy_dir: Path) -> dict:
 
 
 def plain(value):
-    """json.dumps' fallback for numpy values in the series."""
+    """The results as JSON values: numpy values as lists and numbers, floats to 5 digits (the
+    per-step series are most of the file)."""
     if isinstance(value, np.ndarray | np.generic):
-        return value.tolist()
-    raise TypeError(f"not JSON serializable: {type(value).__name__}")
+        value = value.tolist()
+    if isinstance(value, float):
+        return round(value, 5)
+    if isinstance(value, list | tuple):
+        return [plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    return value
 
 
 def relative(path: Path) -> str:
@@ -229,7 +236,7 @@ def main() -> None:
             "checkpoint": relative(args.checkpoint), "summary": summary,
             "tiny_std_dims": normalisation_report(args.checkpoint), "seeds": per_seed}
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(line, indent=1, default=plain))
+    out.write_text(json.dumps(plain(line), separators=(",", ":")))  # compact: the series are long
     print(json.dumps(summary, indent=1))
 
 

@@ -7,9 +7,9 @@ The policy executes the first mu actions and re-plans (receding horizon).
 """
 
 import bisect
-import logging
 import contextlib
 import copy
+import logging
 from collections import deque
 from pathlib import Path
 
@@ -403,7 +403,7 @@ class ViperPolicy(PreTrainedPolicy):
             if config.temporal_ensemble_coeff is not None
             else None
         )
-        self.monitor = None  # an optional monitor: stability.monitor.StabilityMonitor or stability.failure_monitor.FailureMonitor
+        self.monitor = None  # optional: stability.monitor.StabilityMonitor or stability.failure_monitor.FailureMonitor
         self.onnx_model = None  # ONNX Runtime in place of `model` at inference (config.runtime="onnx")
         self._backbone_layout = torch.contiguous_format
         self.reset()

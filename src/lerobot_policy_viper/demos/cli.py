@@ -4,6 +4,7 @@
 """
 
 import argparse
+import ctypes
 import sys
 from pathlib import Path
 
@@ -43,6 +44,12 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _interrupted(root) -> int:
+    print(f"\nviper-record: interrupted; nothing was written to {root}. "
+          "Run the same command again to restart (the same seeds give the same dataset).", file=sys.stderr)
+    return 130
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
@@ -52,13 +59,15 @@ def main(argv: list[str] | None = None) -> int:
                               workers=args.workers, storage=args.storage, overwrite=args.overwrite,
                               max_attempts=args.max_attempts)
         summary = record_dataset(cfg)
+    except ctypes.ArgumentError as e:  # Ctrl-C inside a ctypes call (EGL rendering) arrives wrapped
+        if not isinstance(e.__context__, KeyboardInterrupt) and "KeyboardInterrupt" not in str(e):
+            raise
+        return _interrupted(args.root)
     except (ValueError, FileExistsError, RuntimeError) as e:
         print(f"viper-record: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"\nviper-record: interrupted; nothing was written to {args.root}. "
-              "Run the same command again to restart (the same seeds give the same dataset).", file=sys.stderr)
-        return 130
+        return _interrupted(args.root)
     print(f"{summary.task}: kept {summary.kept} of {summary.attempts} attempts "
           f"(scripted success {summary.success_rate:.0%}), {summary.frames} frames in {summary.wall_s:.1f} s "
           f"({summary.frames_per_s:.0f} frames/s) -> {summary.root}")

@@ -67,7 +67,7 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
                 row = {"task": task, "label": label, "kind": kind, "seed": seed, "success": ep.success,
                        "steps": ep.steps, "failure_step": failure_step(ep.rewards, ep.success),
                        "max_reward": ep.max_reward, "perturb_step": None if p is None else perturb_step,
-                       "plan_steps": [int(s) for s in range(0, ep.steps, policy.config.n_action_steps)][:len(monitor.signals)],
+                       "plan_steps": list(monitor.plan_steps),
                        "signals": np.round(monitor.episode_signals(), 6).tolist(), "checkpoint": str(checkpoint),
                        "note": note}
                 with open(results, "a") as f:

@@ -138,6 +138,7 @@ class FailureMonitor:
     def reset(self) -> None:
         self.step = -1
         self.signals: list[np.ndarray] = []  # (B, S) per re-plan
+        self.plan_steps: list[int] = []  # the control step of each re-plan
         self.scores: list[np.ndarray] = []
         self._plans: list[tuple[int, dict[str, torch.Tensor]]] = []
         self.alarm_step: np.ndarray | None = None
@@ -164,6 +165,7 @@ class FailureMonitor:
         row[:, SIGNALS.index("action_excess")] = self._action_excess(plan["action"])
         self._plans = [*self._plans[-(self.k - 1):], (self.step, plan)] if self.k > 1 else [(self.step, plan)]
         self.signals.append(row)
+        self.plan_steps.append(int(step))
         if self.combination is not None:
             self._score(b)
 

@@ -59,6 +59,13 @@ POLICIES = {
                   "--policy.backbone_channels_last=false"],
         "s_per_step": 2.4,
     },
+    # One change against the preset: lr 3e-4 (backbone too), the state track's best rate; the
+    # single-change half of the `viper_g4_lr3e-4` ablation.
+    "viper_lr3e-4": {
+        "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}", "--policy.optimizer_lr=3e-4",
+                  "--policy.optimizer_lr_backbone=3e-4"],
+        "s_per_step": 3.0,
+    },
     # `windows_per_sample=4` at 4 samples per batch: the preset's 16 training windows per step from
     # 4 anchors, each distinct frame encoded once; lr 3e-4 (backbone too).
     "viper_g4_lr3e-4": {

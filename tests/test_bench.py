@@ -268,6 +268,22 @@ def test_probe_times_a_fixed_workload_and_the_report_shows_the_days_speed(tmp_pa
     assert f"| {line['time']} | {line['cpu']} | {line['probe_s']:.3f} | {steps} | test |" in section
 
 
+def test_cells_on_superseded_demonstrations_rerun_and_leave_the_tables(tmp_path):
+    old = _row("StackCube-v0", "viper", 22)  # no script_version: recorded before it was (version 1)
+    new = {**_row("StackCube-v0", "viper", 90), "script_version": 2}
+    transfer = _row("TransferCube-v0", "viper", 88)  # Transfer Cube's demonstrations never changed
+    results = tmp_path / "results.jsonl"
+    results.write_text(json.dumps(old) + "\n" + json.dumps(transfer) + "\n")
+    assert finished_cells(results) == {transfer["cell"]}  # the Stack Cube cell runs again
+    report = write_report(results, tmp_path / "out").read_text()
+    main_part, superseded = report.split("## Cells on superseded demonstrations")
+    assert "StackCube-v0" not in main_part.split("## Success versus")[0] and "| viper (default) | 22% [" in superseded
+    results.write_text("".join(json.dumps(r) + "\n" for r in (old, transfer, new)))
+    assert finished_cells(results) == {transfer["cell"], new["cell"]}
+    main_part = write_report(results, tmp_path / "out").read_text().split("## Cells on superseded")[0]
+    assert "| viper (default) | 88% [76, 94] | 90% [" in main_part and "22% [" not in main_part
+
+
 def test_machine_names_the_cpu_model_and_its_vector_instruction_sets():
     info = machine_info()
     assert info["cpu_model"] and info["cpu_model"] != "unknown" and info["cores"] >= 1

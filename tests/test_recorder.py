@@ -1,5 +1,6 @@
 """viper-record: a real LeRobotDataset on disk, deterministic, never half-written."""
 
+import json
 import signal
 import subprocess
 import time
@@ -12,7 +13,8 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from helpers import BIN, SUBPROCESS_ENV, run
 
 from lerobot_policy_viper.demos.recorder import RecordingConfig, record_dataset
-from lerobot_policy_viper.tasks.recording import Recording
+from lerobot_policy_viper.demos.scripted import SCRIPT_VERSIONS
+from lerobot_policy_viper.tasks.recording import RECORDING_INFO, Recording
 
 VIPER_RECORD = BIN / "viper-record"
 
@@ -45,6 +47,7 @@ def test_cli_records_a_dataset_lerobot_loads(recorded):
     assert item["task"].startswith("Place the blue cube")
     rec = Recording.read(root)
     assert (rec.task, rec.render_profile, rec.image_size, rec.env_state, rec.fps) == ("StackCube-v0", "fast", (48, 64), False, 50)
+    assert json.loads((root / RECORDING_INFO).read_text())["script_version"] == SCRIPT_VERSIONS["StackCube-v0"] == 2
     assert not any(p.name.startswith(".") for p in root.parent.iterdir())  # no staging left
 
 

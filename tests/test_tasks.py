@@ -9,6 +9,7 @@ from gymnasium.utils.env_checker import check_env
 from lerobot.envs.factory import make_env_config
 
 from lerobot_policy_viper.demos.rollout import record_episode
+from lerobot_policy_viper.demos.scripted import SCRIPT_VERSIONS, SCRIPTS
 from lerobot_policy_viper.tasks import TASKS
 from lerobot_policy_viper.tasks.env import AlohaTaskEnv
 from lerobot_policy_viper.tasks.tasks import get_task
@@ -69,6 +70,29 @@ def test_scripted_policy_reaches_reward_stages_in_order(task):
     assert ep.success and ep.scripted_max_reward == 4
     assert all((ep.rewards >= k).any() for k in range(1, 5))
     assert first == sorted(first), first
+
+
+def _longest_still_run_before_motion(actions: np.ndarray, tol: float = 1e-3) -> list[int]:
+    """Per arm, the longest run of steps whose joint command (6 joints + gripper) changes by < tol,
+    among the runs after which that arm moves again (its final rest does not count)."""
+    runs = []
+    for arm in (slice(0, 7), slice(7, 14)):
+        moving = np.abs(np.diff(actions[:, arm], axis=0)).max(axis=1) > tol
+        run = best = 0
+        for still in ~moving[: np.nonzero(moving)[0].max()]:
+            run = run + 1 if still else 0
+            best = max(best, run)
+        runs.append(best)
+    return runs
+
+
+@pytest.mark.parametrize("task", ALL)
+def test_scripted_arms_never_wait_still_before_moving_on(task):
+    """A still arm that later leaves gives inputs that cannot tell when to leave (the scripted
+    Stack Cube / Cube Storage right arm held still for 60-68 steps, longer than the 50-step proprio
+    history, and a policy re-planning every step never left: benchmarks/results/replanning/)."""
+    ep = record_episode(small_env(task, obs_type="state"), GOOD_SEED[task])
+    assert max(_longest_still_run_before_motion(ep.actions)) <= 20
 
 
 @pytest.mark.parametrize("task", ALL)
@@ -249,6 +273,7 @@ def test_constants_are_defined_once_and_agree():
     assert gym.spec("viper_aloha/TransferCube-v0").max_episode_steps == EPISODE_STEPS
     assert make_env_config("viper_aloha").episode_length == EPISODE_STEPS
     assert np.isinf(env.observation_space["agent_pos"].low).all() and np.isinf(env.observation_space["environment_state"].high).all()
+    assert set(SCRIPT_VERSIONS) == set(SCRIPTS) == set(TASKS)  # every task's demonstrations have a version
     env.close()
 
 

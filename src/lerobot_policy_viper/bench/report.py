@@ -13,7 +13,7 @@ from pathlib import Path
 
 from ..tasks.tasks import TASKS, get_task
 from .grid import ABLATIONS, ATTRIBUTION, BASELINES, CAMERA_ABLATIONS, COMMON, CONFIGS, POLICIES, REPLANNING
-from .runner import read_jsonl
+from .runner import is_current, read_jsonl
 from .stats import overlap
 
 
@@ -280,11 +280,27 @@ def timing_note(measured: list[dict]) -> list[str]:
     return lines + [""]
 
 
+def superseded_section(rows: list[dict], timing: dict) -> list[str]:
+    """The cells trained on an older version of a task's scripted demonstrations: kept as the
+    "before" of the change that replaced them, out of every other table."""
+    parts = ["## Cells on superseded demonstrations", "",
+             "Trained on an older version of the task's scripted demonstrations "
+             "(`demos.scripted.SCRIPT_VERSIONS`; version 1: the Stack Cube / Cube Storage right arm held "
+             "still for 60-68 steps while it waited). The tables above hold only the current version.", ""]
+    for track in ("state", "camera"):
+        policies = tuple(dict.fromkeys(r["policy"] for r in rows if r["track"] == track and r["lr"] is None))
+        if policies:
+            parts += [f"### {track} track, script version 1", "", table(rows, track, policies, timing), ""]
+    return parts
+
+
 def write_report(results: Path, dest: Path) -> Path:
     """report.md and the PNGs in `dest`, from `results` and the timing files beside it (if any)."""
     if not results.is_file():
         raise FileNotFoundError(f"no results file {results}: run `viper-bench run` first")
-    rows = read_jsonl(results)
+    every = read_jsonl(results)
+    rows = [r for r in every if is_current(r)]
+    superseded = [r for r in every if not is_current(r)]
     measured = timing_files(results)
     timing = {key: t for m in measured for key, t in m["ms_per_action"].items()}
     dest.mkdir(parents=True, exist_ok=True)
@@ -311,6 +327,8 @@ def write_report(results: Path, dest: Path) -> Path:
         parts += ["## Re-planning interval, state track", "", "One trained Viper model per task, executing mu = 1 "
                   "(viper), 5 or 50 of its predicted actions per plan.", "", table(rows, "state", policies, timing), "",
                   *comparisons(rows, "state", REPLANNING), "", *stages(rows, "state", policies)]
+    if superseded:
+        parts += superseded_section(superseded, timing)
     parts += speed_section(rows, read_jsonl(results.parent / "probes.jsonl"))
     parts += configurations(rows)
     lr_rows = [r for r in rows if r["lr"] is not None]

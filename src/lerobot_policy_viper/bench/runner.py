@@ -4,7 +4,9 @@ with `lerobot-eval` in every inference mode, and append the finished cell to the
 
 Everything resumes: an interrupted training continues with `lerobot-train --resume=true`, an
 evaluation whose `eval_info.json` exists is not run again, and a cell already in the results file
-(JSONL, one line per finished cell) is skipped.
+(JSONL, one line per finished cell) is skipped, unless its row was trained on an older version of
+the task's scripted demonstrations (`demos.scripted.SCRIPT_VERSIONS`): then the data is recorded
+again and the cell reruns, its old row kept as superseded.
 """
 
 import json
@@ -17,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+from ..demos.scripted import SCRIPT_VERSIONS
+from ..tasks.recording import RECORDING_INFO
 from ..tasks.tasks import MAX_REWARD
 from .grid import DEMOS, EVAL_EPISODES, EVAL_SEED, Cell
 from .machine import cpu_key, machine, machine_info
@@ -40,14 +44,25 @@ def data_dir(out: Path, task: str, track) -> Path:
 RECORD_WORKERS = min(2, os.cpu_count() or 1)
 
 
+def script_version(data: Path) -> int:
+    """The scripted demonstrations' version a recording was made with (1 before it was recorded)."""
+    return json.loads((Path(data) / RECORDING_INFO).read_text()).get("script_version", 1)
+
+
+def is_current(row: dict) -> bool:
+    """Whether a results row was trained on the task's current scripted demonstrations."""
+    return row.get("script_version", 1) == SCRIPT_VERSIONS[row["task"]]
+
+
 def record(out: Path, cell: Cell, log, demos: int = DEMOS) -> Path:
-    """The cell's demonstrations (recorded once per task and track, then reused)."""
+    """The cell's demonstrations (recorded once per task and track, then reused while their
+    scripted version is the task's current one)."""
     root = data_dir(out, cell.task, cell.track_spec)
-    if (root / "meta" / "info.json").is_file():
+    if (root / "meta" / "info.json").is_file() and script_version(root) == SCRIPT_VERSIONS[cell.task]:
         return root
     size = "none" if cell.track_spec.image_size is None else "{}x{}".format(*cell.track_spec.image_size)
     _run([BIN / "viper-record", "--task", cell.task, "--episodes", str(demos), "--root", root, "--image-size", size,
-          "--seed", "0", "--workers", str(RECORD_WORKERS)], log)
+          "--seed", "0", "--workers", str(RECORD_WORKERS), "--overwrite"], log)
     return root
 
 
@@ -237,7 +252,8 @@ def stage_counts(info: dict) -> list[int]:
 
 
 def finished_cells(results: Path) -> set[str]:
-    return {row["cell"] for row in read_jsonl(results)}
+    """The cells with a row on the current demonstrations (older rows stay in the file, superseded)."""
+    return {row["cell"] for row in read_jsonl(results) if is_current(row)}
 
 
 def measured_eval_min(results: Path) -> dict[tuple[str, str, str], float]:
@@ -283,7 +299,8 @@ def run_cell(out: Path, cell: Cell, results: Path, note: str, lr: float | None =
            "s_per_step": round(times[str(last)] / last, 3),
            "samples_per_s": round(last * config_batch(training) / times[str(last)], 2),
            "probe_s": probes["resnet18_s"], "probe_steps": probes,
-           "policy_type": config.get("type"), "evals": evals, "eval_seed": EVAL_SEED, "note": note,
+           "policy_type": config.get("type"), "evals": evals, "eval_seed": EVAL_SEED,
+           "script_version": script_version(data), "note": note,
            "machine": machine(), "cpu": cpu_key(machine_info()), "commit": commit()}
     append_jsonl(results, row)
     return row

@@ -27,6 +27,7 @@ from ..tasks.env import AlohaTaskEnv
 from ..tasks.recording import Recording, write_recording_info
 from ..tasks.tasks import get_task
 from .rollout import Episode, record_episode
+from .scripted import SCRIPT_VERSIONS
 
 
 @dataclass
@@ -198,7 +199,7 @@ def record_dataset(cfg: RecordingConfig, progress: bool = True) -> RecordingSumm
                              env_state=cfg.env_state)
         write_recording_info(staging, contract, seed=cfg.seed, episodes=cfg.episodes, storage=cfg.storage,
                              workers=cfg.workers, attempts=attempts, success_rate=summary.success_rate,
-                             failed_seeds=failed)
+                             failed_seeds=failed, script_version=SCRIPT_VERSIONS[cfg.task])
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

@@ -3,7 +3,9 @@
 A policy is two lists of waypoints (step t, xyz, quaternion, gripper 1 = open / 0 = closed), one
 per arm, built from the initial mocap poses and object poses; between waypoints xyz, the raw
 quaternion and the gripper are interpolated linearly (as ACT's scripted policies do). The
-waypoints are those of facts §3; Insertion has its own tuning (see `insertion_waypoints`).
+waypoints are those of facts §3, except that Insertion has its own tuning (see
+`insertion_waypoints`) and the right arm of Stack Cube and Cube Storage never holds still while it
+waits (`WAIT_FROM`, `WAIT_TO`).
 """
 
 from dataclasses import dataclass
@@ -144,16 +146,30 @@ def insertion_waypoints(init_left, init_right, objects, placed=None) -> Waypoint
     return WaypointPolicy(left, right)
 
 
+# The version of each task's scripted demonstrations, written into its recordings
+# (`meta/viper_recording.json`, "script_version"; recordings without it are version 1) so that
+# results on older demonstrations are told apart. Stack Cube and Cube Storage 1: facts §3 (the right
+# arm held still at its wait point from step 200 to 270); 2: that arm drifts while it waits (below).
+SCRIPT_VERSIONS = {"TransferCube-v0": 1, "Insertion-v0": 1, "StackCube-v0": 2, "CubeStorage-v0": 2}
+
+# Where the right arm of Stack Cube and Cube Storage waits for the left arm: it drifts from the
+# first point (step 200) to the second (step 270), inwards and up, instead of holding still as in
+# facts §3. A still arm for 70 steps (longer than the 50-step proprio history) gives inputs that
+# cannot tell when to leave, and a policy re-planning every step postponed its departure there
+# (benchmarks/results/replanning/); along the drift the arm's own position says how long it has waited.
+WAIT_FROM, WAIT_TO = np.array([0.15, 0.5, 0.15]), np.array([0.12, 0.5, 0.2])
+
+
 def _right_pick_and_drop(init_right, cube, q_right, over, drop, retreat) -> list[Waypoint]:
-    """Right arm of Stack Cube and Cube Storage: pick the red cube, wait beside the centre while
-    the left arm places its object, move over the target, lower, release, retreat."""
-    wait = np.array([0.15, 0.5, 0.15])
+    """Right arm of Stack Cube and Cube Storage: pick the red cube, drift beside the centre while
+    the left arm places its object (`WAIT_FROM` -> `WAIT_TO`), move over the target, lower,
+    release, retreat."""
     return [_start(init_right),
             _wp(90, cube + [0, 0, 0.12], q_right, 1),
             _wp(130, cube + [0, 0, -0.015], q_right, 1),
             _wp(170, cube + [0, 0, -0.015], q_right, 0),
-            _wp(200, wait, q_right, 0),
-            _wp(270, wait, q_right, 0),
+            _wp(200, WAIT_FROM, q_right, 0),
+            _wp(270, WAIT_TO, q_right, 0),
             _wp(320, over, q_right, 0),
             _wp(360, drop, q_right, 0),
             _wp(370, drop, q_right, 1),

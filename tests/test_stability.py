@@ -475,6 +475,13 @@ def test_failure_cli_records_signals_and_failure_steps_and_reports(trained, tmp_
     text = (dest / "README.md").read_text()
     assert "Not scored: fit_combination needs failed and successful episodes." in text
     assert "nothing else running" in text
+    # Resuming skips what is recorded for the same task only: a label reused on another task is recorded.
+    results.write_text("".join(json.dumps({**r, "task": "StackCube-v0"}) + "\n" for r in rows))
+    run([BIN / "viper-stability", "failure", "--checkpoint", f"TransferCube-v0:tiny={ckpt}",
+         "--dataset", f"TransferCube-v0={data}", "--kinds", "none", "--seeds", "2", "--steps", "30",
+         "--results", results, "--dest", dest])
+    again = [json.loads(line) for line in results.read_text().splitlines()][len(rows):]
+    assert [(r["task"], r["kind"], r["seed"]) for r in again] == [("TransferCube-v0", "none", s) for s in (100000, 100001)]
     proc = run([BIN / "viper-stability", "failure", "--checkpoint", "TransferCube-v0=x", "--dataset",
                 f"TransferCube-v0={data}", "--results", results], check=False)
     assert proc.returncode == 2 and "TASK:LABEL=PATH" in proc.stderr

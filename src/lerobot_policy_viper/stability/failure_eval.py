@@ -46,10 +46,10 @@ def failure_step(rewards: list[float], success: bool) -> int | None:
 def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], perturb_step: int, results: Path,
            label: str, max_steps: int = EPISODE_STEPS, note: str = "", log=print) -> Path:
     """Episodes of `checkpoint` with the failure monitor's signals, one JSONL row each, for every
-    (label, kind, seed) not yet in `results`; kind "none" is unperturbed."""
+    (task, label, kind, seed) not yet in `results`; kind "none" is unperturbed."""
     done = set()
     if results.is_file():
-        done = {(r["label"], r["kind"], r["seed"]) for r in map(json.loads, results.read_text().splitlines())}
+        done = {(r["task"], r["label"], r["kind"], r["seed"]) for r in map(json.loads, results.read_text().splitlines())}
     policy, pre, post = load_viper(checkpoint)
     attach(policy, pre, None, episode_steps=max_steps)
     env = make_env(task, policy.config.input_features, Recording.read(dataset))
@@ -57,7 +57,7 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
     try:
         for kind in kinds:
             for seed in seeds:
-                if (label, kind, seed) in done:
+                if (task, label, kind, seed) in done:
                     continue
                 p = None if kind == "none" else perturbation(kind, perturb_step)
                 ep = run_episode(policy, pre, post, env, seed, max_steps,

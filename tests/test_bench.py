@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 from helpers import SMALL
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_policy_viper.bench import grid as grid_mod
 from lerobot_policy_viper.bench import probe as probe_mod
@@ -14,8 +15,10 @@ from lerobot_policy_viper.bench.grid import _ACT, POLICIES, Cell, PolicySpec, Tr
 from lerobot_policy_viper.bench.machine import ISA_FLAGS, cpu_key, machine, machine_info
 from lerobot_policy_viper.bench.report import write_report
 from lerobot_policy_viper.bench.runner import (Training, best_lrs, checkpoint_curve, evaluate, finished_cells,
-                                               measured_eval_min, read_jsonl, run_cell, stage_counts)
+                                               measured_eval_min, read_jsonl, record, run_cell, script_version,
+                                               stage_counts)
 from lerobot_policy_viper.bench.stats import overlap, wilson
+from lerobot_policy_viper.tasks.recording import RECORDING_INFO
 
 
 def test_wilson_interval_matches_known_values():
@@ -282,6 +285,22 @@ def test_cells_on_superseded_demonstrations_rerun_and_leave_the_tables(tmp_path)
     assert finished_cells(results) == {transfer["cell"], new["cell"]}
     main_part = write_report(results, tmp_path / "out").read_text().split("## Cells on superseded")[0]
     assert "| viper (default) | 88% [76, 94] | 90% [" in main_part and "22% [" not in main_part
+
+
+@pytest.mark.slow
+def test_data_of_older_demonstrations_is_recorded_again_and_its_models_dropped(tmp_path):
+    cell = Cell("StackCube-v0", "viper", "state")
+    root = tmp_path / "data" / "StackCube-v0_state"
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text("{}")
+    (root / RECORDING_INFO).write_text(json.dumps({"task": "StackCube-v0", "render_profile": "fast"}))  # version 1
+    stale = tmp_path / "runs" / "StackCube-v0" / "state" / "act" / "seed0" / "checkpoint_times.json"
+    stale.parent.mkdir(parents=True)
+    stale.write_text("{}")
+    with open(tmp_path / "record.log", "wb") as log:
+        assert record(tmp_path, cell, log, demos=1) == root
+    assert script_version(root) == 2 and not stale.parent.parent.parent.exists()
+    assert LeRobotDataset("local/viper_aloha", root=root).num_episodes == 1
 
 
 def test_machine_names_the_cpu_model_and_its_vector_instruction_sets():

@@ -58,8 +58,11 @@ def record(out: Path, cell: Cell, log, demos: int = DEMOS) -> Path:
     """The cell's demonstrations (recorded once per task and track, then reused while their
     scripted version is the task's current one)."""
     root = data_dir(out, cell.task, cell.track_spec)
-    if (root / "meta" / "info.json").is_file() and script_version(root) == SCRIPT_VERSIONS[cell.task]:
-        return root
+    if (root / "meta" / "info.json").is_file():
+        if script_version(root) == SCRIPT_VERSIONS[cell.task]:
+            return root
+        # Older demonstrations: every model trained on them (any policy, this task and track) is stale.
+        shutil.rmtree(out / "runs" / cell.task / cell.track, ignore_errors=True)
     size = "none" if cell.track_spec.image_size is None else "{}x{}".format(*cell.track_spec.image_size)
     _run([BIN / "viper-record", "--task", cell.task, "--episodes", str(demos), "--root", root, "--image-size", size,
           "--seed", "0", "--workers", str(RECORD_WORKERS), "--overwrite"], log)

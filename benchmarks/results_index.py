@@ -39,6 +39,7 @@ SCRIPTS = {  # folder -> the script (or command) that writes it
     "scripted": "benchmarks/bench_scripted.py",
     "stability": "viper-stability (src/lerobot_policy_viper/stability)",
     "stability_monitor": "benchmarks/stability_suite.py",
+    "failure_monitor": "viper-stability failure",
     "stability_suite": "benchmarks/stability_suite.py",
     "test_suite": "make test",
 }

@@ -289,8 +289,10 @@ def superseded_section(rows: list[dict], timing: dict) -> list[str]:
              "still for 60-68 steps while it waited). The tables above hold only the current version.", ""]
     for track in ("state", "camera"):
         policies = tuple(dict.fromkeys(r["policy"] for r in rows if r["track"] == track and r["lr"] is None))
+        versions = sorted({r.get("script_version", 1) for r in rows if r["track"] == track})
         if policies:
-            parts += [f"### {track} track, script version 1", "", table(rows, track, policies, timing), ""]
+            parts += [f"### {track} track, script version {', '.join(map(str, versions))}", "",
+                      table(rows, track, policies, timing), ""]
     return parts
 
 

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from ..demos.scripted import SCRIPT_VERSIONS
-from ..tasks.recording import RECORDING_INFO
+from ..tasks.recording import Recording
 from ..tasks.tasks import MAX_REWARD
 from .grid import DEMOS, EVAL_EPISODES, EVAL_SEED, Cell
 from .machine import cpu_key, machine, machine_info
@@ -45,8 +45,8 @@ RECORD_WORKERS = min(2, os.cpu_count() or 1)
 
 
 def script_version(data: Path) -> int:
-    """The scripted demonstrations' version a recording was made with (1 before it was recorded)."""
-    return json.loads((Path(data) / RECORDING_INFO).read_text()).get("script_version", 1)
+    """The scripted demonstrations' version a recording was made with."""
+    return Recording.read(data).script_version
 
 
 def is_current(row: dict) -> bool:

@@ -196,10 +196,10 @@ def record_dataset(cfg: RecordingConfig, progress: bool = True) -> RecordingSumm
         summary = RecordingSummary(cfg.task, str(cfg.root), kept, attempts, frames,
                                    time.perf_counter() - start, failed)
         contract = Recording(task=cfg.task, render_profile=cfg.render_profile, image_size=cfg.image_size,
-                             env_state=cfg.env_state)
+                             env_state=cfg.env_state, script_version=SCRIPT_VERSIONS[cfg.task])
         write_recording_info(staging, contract, seed=cfg.seed, episodes=cfg.episodes, storage=cfg.storage,
                              workers=cfg.workers, attempts=attempts, success_rate=summary.success_rate,
-                             failed_seeds=failed, script_version=SCRIPT_VERSIONS[cfg.task])
+                             failed_seeds=failed)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

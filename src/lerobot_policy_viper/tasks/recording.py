@@ -23,6 +23,8 @@ class Recording:
         env_state: whether `observation.environment_state` (object poses) was stored.
         camera: the recorded camera.
         fps: frames per second (the control rate).
+        script_version: the version of the task's scripted demonstrations
+            (`demos.scripted.SCRIPT_VERSIONS`; 1 for recordings made before it was recorded).
     """
 
     task: str
@@ -31,6 +33,7 @@ class Recording:
     env_state: bool
     camera: str = TOP_CAMERA
     fps: int = CONTROL_FPS
+    script_version: int = 1
 
     def __post_init__(self):
         if self.render_profile not in RENDER_PROFILES:
@@ -47,7 +50,8 @@ class Recording:
         return cls(task=info["task"], render_profile=info["render_profile"],
                    image_size=tuple(size) if size else None,
                    env_state=info.get("env_state", True),  # recordings before the option always stored it
-                   camera=info.get("camera", TOP_CAMERA), fps=info.get("fps", CONTROL_FPS))
+                   camera=info.get("camera", TOP_CAMERA), fps=info.get("fps", CONTROL_FPS),
+                   script_version=info.get("script_version", 1))
 
     @property
     def camera_size(self) -> tuple[int, int]:
@@ -64,7 +68,8 @@ def write_recording_info(root: str | Path, recording: Recording, **extra) -> Non
     """Write the contract (and `extra` facts such as seeds and attempts) into a dataset folder."""
     info = {"task": recording.task, "render_profile": recording.render_profile,
             "image_size": list(recording.image_size) if recording.image_size else None,
-            "env_state": recording.env_state, "camera": recording.camera, "fps": recording.fps, **extra}
+            "env_state": recording.env_state, "camera": recording.camera, "fps": recording.fps,
+            "script_version": recording.script_version, **extra}
     path = Path(root) / RECORDING_INFO
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(info, indent=2))

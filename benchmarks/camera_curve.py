@@ -20,7 +20,7 @@ Checkpoints: `lerobot-train` saves every `--save-minutes` of training, expressed
 time at which each checkpoint appears is recorded too (`checkpoint_times.json`), and the curve
 uses it. Learning rates are constant after warm-up, so a checkpoint at 20 minutes is what 20
 minutes of training gives. Every stage resumes: an interrupted `train` continues with
-`lerobot-train --resume=true`, `eval` skips checkpoints already in the results file (JSONL, one
+`lerobot-train --resume=true` (so does a finished run given a longer `--budget-minutes`), `eval` skips checkpoints already in the results file (JSONL, one
 line per evaluated checkpoint, appended as each finishes).
 """
 
@@ -136,7 +136,8 @@ def train(args) -> None:
         if _budget_spent(args, times, total):
             print(f"{args.policy}: training finished ({max(map(int, times))} steps, {max(times.values()) / 60:.1f} min)")
             return
-        cmd = [str(BIN / "lerobot-train"), f"--config_path={last}", "--resume=true"]
+        # The step count of the budget asked now (a longer budget extends a finished run).
+        cmd = [str(BIN / "lerobot-train"), f"--config_path={last}", "--resume=true", f"--steps={total}"]
         print(f"{args.policy}: resuming at step {max(map(int, times), default=0)} of {total}")
     else:
         shutil.rmtree(run, ignore_errors=True)

@@ -165,3 +165,14 @@ def test_evaluate_scores_held_out_seeds_against_the_elapsed_and_random_rules():
     elapsed = next(v for k, v in rules.items() if k.startswith("elapsed"))
     assert elapsed["median_lead_steps"] < 0 or elapsed["median_lead_steps"] < rules["combination"]["median_lead_steps"]
     assert elapsed_threshold(rows, 0.1) <= 250 and rules["random"]["failures"] == 10
+
+
+def test_evaluate_scores_up_to_the_longest_episode_by_default():
+    rng = np.random.default_rng(1)
+    rows = synthetic_rows(rng, range(20))
+    for r in rows:  # episodes of an environment run past the default 400 steps
+        if not r["success"]:
+            r["steps"], r["plan_steps"] = 600, list(range(600))
+            r["signals"] = r["signals"] + r["signals"][:200]
+    curve = evaluate(rows, train_seeds=set(range(10)))["auroc_by_step"]["combination"]
+    assert max(curve) == 575

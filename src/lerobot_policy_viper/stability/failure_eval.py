@@ -124,9 +124,11 @@ def elapsed_threshold(rows: list[dict], target: float) -> int:
     return EPISODE_STEPS
 
 
-def evaluate(rows: list[dict], train_seeds: set[int], target: float = 0.1, grid: range = range(0, EPISODE_STEPS, 25),
+def evaluate(rows: list[dict], train_seeds: set[int], target: float = 0.1, grid: range | None = None,
              rng_seed: int = 0) -> dict:
-    """Fit on rows of `train_seeds`, score on the others (see the module docstring)."""
+    """Fit on rows of `train_seeds`, score on the others (see the module docstring); AUROC at every
+    25th step of the longest episode unless `grid` says otherwise."""
+    grid = range(0, max(r["steps"] for r in rows), 25) if grid is None else grid
     train = [r for r in rows if r["seed"] in train_seeds]
     test = [r for r in rows if r["seed"] not in train_seeds]
     combo = fit_combination([{"signals": np.asarray(r["signals"]), "failed": not r["success"]} for r in train], target)

@@ -176,3 +176,16 @@ def test_evaluate_scores_up_to_the_longest_episode_by_default():
             r["signals"] = r["signals"] + r["signals"][:200]
     curve = evaluate(rows, train_seeds=set(range(10)))["auroc_by_step"]["combination"]
     assert max(curve) == 575
+
+
+def test_lead_is_also_measured_against_the_step_failure_became_certain():
+    from lerobot_policy_viper.stability.failure_eval import _rule_summary
+
+    rows = [{"success": False, "failure_step": 100, "certain_failure_step": 250},  # recoverable until 250
+            {"success": False, "failure_step": 100, "certain_failure_step": 100},
+            {"success": False, "failure_step": 80},  # not labelled
+            {"success": True, "failure_step": None}]
+    s = _rule_summary(rows, [150, 150, 50, None])
+    assert s["recall"] == 1.0 and s["false_alarm_rate"] == 0.0
+    assert s["recall_before_failure_step"] == pytest.approx(1 / 3, abs=1e-3) and s["median_lead_steps"] == -50
+    assert s["labelled_failures"] == 2 and s["recall_before_certain"] == 0.5 and s["median_lead_certain_steps"] == 25

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 from helpers import BIN, random_training_batch, run, small_config
+from lerobot.utils.constants import OBS_STATE
 
 from lerobot_policy_viper.modeling_viper import ViperPolicy
 from lerobot_policy_viper.stability.analysis import Perturbation, analyse
@@ -472,6 +473,13 @@ def test_failure_cli_records_signals_and_failure_steps_and_reports(trained, tmp_
     for r in rows:
         assert len(r["signals"]) == len(r["plan_steps"]) == 30 and len(r["signals"][0]) == 5
         assert not r["success"] and 0 <= r["failure_step"] <= 30
+    # Restart labels on the scored (second) half of the seeds only: a 3-step model cannot succeed
+    # from any restart, so failure is certain at its failure step, and the replays reproduce it.
+    for r in rows:
+        if r["seed"] == 100001:
+            assert r["certain_failure_step"] == r["failure_step"] and r["restarts"] == 1 and r["replayed"], r
+        else:
+            assert "certain_failure_step" not in r
     text = (dest / "README.md").read_text()
     assert "Not scored: fit_combination needs failed and successful episodes." in text
     assert "nothing else running" in text
@@ -505,5 +513,21 @@ def test_closed_loop_reports_the_failure_monitors_first_alarm(trained, tmp_path)
     monitor = attach(policy, pre, Combination(weights, [0.0] * n, [1.0] * n, 0.5, 0.1))
     assert monitor.low is not None  # the action range came from the checkpoint's statistics
     ep = run_episode(policy, pre, post, env, seed=100000, max_steps=5)
-    env.close()
     assert ep.alarm_step == 1 and len(ep.rewards) == 5
+    # Continuing from a saved simulation state: the first observation is the one the episode had there.
+    seen, saved, run_index = {0: {}, 1: {}}, {}, [0]
+
+    def keep(t, batch, action):
+        seen[run_index[0]][t] = batch[OBS_STATE].clone()
+
+    def snapshot(t, e):
+        if t == 3:
+            saved[t] = e.sim.get_state()
+        return False
+
+    run_episode(policy, pre, post, env, seed=100000, max_steps=6, perturb=snapshot, on_action=keep)
+    run_index[0] = 1
+    again = run_episode(policy, pre, post, env, seed=100000, max_steps=6, on_action=keep, start=(3, saved[3]))
+    env.close()
+    assert sorted(seen[1]) == [3, 4, 5] and again.steps == 6 and len(again.rewards) == 3
+    assert torch.equal(seen[1][3], seen[0][3])

@@ -154,9 +154,11 @@ def failure(args) -> int:
             get_task(task)
             if task not in datasets:
                 raise ValueError(f"--checkpoint {spec}: no --dataset {task}=PATH.")
-            record_failures(path, task, datasets[task], held_out_seeds(args.seeds), args.kinds, args.step,
+            seeds = held_out_seeds(args.seeds)
+            # failures of the seeds the report scores (its second half) get restart labels
+            record_failures(path, task, datasets[task], seeds, args.kinds, args.step,
                             args.results, label, max_steps=args.steps, note=args.note,
-                            log=lambda line: print(line, flush=True))
+                            log=lambda line: print(line, flush=True), label_seeds=set(seeds[max(1, len(seeds) // 2):]))
     command, machine = _provenance()
     for path in failure_report(args.results, args.dest, target=args.false_alarms, command=command, machine=machine):
         print(f"wrote {path}")

@@ -7,6 +7,11 @@ rises again (the task's reward is its stage: grasped, lifted, placed, ...); from
 that last rise the episode stalls until the step limit. That step, not the step limit, is what a
 warning must precede: lead = failure step - alarm step (positive: warned before it stalled).
 
+Certain failure step (`certain_failure_step`, on the scored seeds' failures): a stall is not yet a
+certain failure if restarting the policy there (histories cleared, the simulation as it was)
+still succeeds. Restarts every `RESTART_EVERY` steps from the failure step find the first step from
+which it no longer does; the lead against it is reported beside the lead against the failure step.
+
 Scores, on held-out episodes only:
 - AUROC at step t of "this episode will fail", among the episodes still running at t, for the
   combination's score and for each signal's running maximum alone, and for the elapsed rule
@@ -43,10 +48,48 @@ def failure_step(rewards: list[float], success: bool) -> int | None:
     return last_rise + 1
 
 
+RESTART_EVERY = 50  # steps between the restarts that label when a failure became certain
+
+
+def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, failure_at: int, perturb=None,
+                         override=None, every: int = RESTART_EVERY) -> dict:
+    """When a failed episode could no longer succeed: the first of the steps failure_at,
+    failure_at + every, ... from which restarting the policy (its histories cleared, the
+    simulation as it was at that step, perturbations as in the episode) does not succeed within
+    `max_steps`; `max_steps` if every restart succeeds. The episode is replayed to get the
+    simulation states; `replayed` says whether the replay failed at the same step (the policy and
+    the simulation are deterministic, so it should). A failing restart is taken to mean that later
+    ones fail too (not checked)."""
+    points = list(range(failure_at, max_steps, every))
+    states = {}
+
+    def snapshot(t, e):
+        if t in points:
+            states[t] = e.sim.get_state()
+        return perturb(t, e) if perturb is not None else False
+
+    replay = run_episode(policy, pre, post, env, seed, max_steps, perturb=snapshot, override=override)
+    certain, restarts = max_steps, 0
+    for t in points:
+        if t not in states:  # the replay ended before t (the simulation went unstable)
+            certain = t
+            break
+        restarts += 1
+        if not run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=override,
+                           start=(t, states[t])).success:
+            certain = t
+            break
+    replayed = not replay.success and failure_step(replay.rewards, False) == failure_at
+    return {"certain_failure_step": certain, "restarts": restarts, "replayed": replayed}
+
+
 def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], perturb_step: int, results: Path,
-           label: str, max_steps: int = EPISODE_STEPS, note: str = "", log=print) -> Path:
+           label: str, max_steps: int = EPISODE_STEPS, note: str = "", log=print,
+           label_seeds: set[int] | None = None) -> Path:
     """Episodes of `checkpoint` with the failure monitor's signals, one JSONL row each, for every
-    (task, label, kind, seed) not yet in `results`; kind "none" is unperturbed."""
+    (task, label, kind, seed) not yet in `results`; kind "none" is unperturbed. The failed
+    episodes of `label_seeds` (all seeds if None) also get `certain_failure_step`, including rows
+    recorded before without it (the file is rewritten whole)."""
     done = set()
     if results.is_file():
         done = {(r["task"], r["label"], r["kind"], r["seed"]) for r in map(json.loads, results.read_text().splitlines())}
@@ -65,7 +108,7 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
                                  override=(lambda t, a: p.override(t, a) if p else a))
                 monitor = policy.monitor
                 row = {"task": task, "label": label, "kind": kind, "seed": seed, "success": ep.success,
-                       "steps": ep.steps, "failure_step": failure_step(ep.rewards, ep.success),
+                       "steps": ep.steps, "max_steps": max_steps, "failure_step": failure_step(ep.rewards, ep.success),
                        "max_reward": ep.max_reward, "perturb_step": None if p is None else perturb_step,
                        "plan_steps": list(monitor.plan_steps),
                        "signals": np.round(monitor.episode_signals(), 6).tolist(), "checkpoint": str(checkpoint),
@@ -73,9 +116,27 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
                 with open(results, "a") as f:
                     f.write(json.dumps(row) + "\n")
                 log(f"{label} {kind} seed {seed}: success={ep.success} steps={ep.steps} failure_step={row['failure_step']}")
+        _label_certain_failures(policy, pre, post, env, task, label, perturb_step, results, label_seeds, log)
     finally:
         env.close()
     return results
+
+
+def _label_certain_failures(policy, pre, post, env, task, label, perturb_step, results, seeds, log) -> None:
+    rows = [json.loads(line) for line in results.read_text().splitlines()]
+    todo = [r for r in rows if r["task"] == task and r["label"] == label and not r["success"]
+            and "certain_failure_step" not in r and (seeds is None or r["seed"] in seeds)]
+    for r in todo:
+        p = None if r["kind"] == "none" else perturbation(r["kind"], perturb_step)
+        r.update(certain_failure_step(policy, pre, post, env, r["seed"], r.get("max_steps", EPISODE_STEPS),
+                                      r["failure_step"],
+                                      perturb=(lambda t, e, p=p: p.apply(e) if p and t == p.step else False),
+                                      override=(lambda t, a, p=p: p.override(t, a) if p else a)))
+        log(f"{label} {r['kind']} seed {r['seed']}: failure certain at step {r['certain_failure_step']} "
+            f"(failure step {r['failure_step']}, {r['restarts']} restarts, replayed: {r['replayed']})")
+        tmp = results.with_suffix(".tmp")  # rewritten whole after each label: a crash loses nothing recorded
+        tmp.write_text("".join(json.dumps(row) + "\n" for row in rows))
+        tmp.replace(results)
 
 
 def auroc(scores: np.ndarray, failed: np.ndarray) -> float | None:
@@ -108,10 +169,16 @@ def _rule_summary(rows: list[dict], alarm_steps: list[int | None]) -> dict:
     fails = [(r, a) for r, a in zip(rows, alarm_steps, strict=True) if not r["success"]]
     succ = [a for r, a in zip(rows, alarm_steps, strict=True) if r["success"]]
     leads = [r["failure_step"] - a for r, a in fails if a is not None]
+    # against the step from which the failure was certain (restart labels), where the rows have it
+    labelled = [(r, a) for r, a in fails if "certain_failure_step" in r]
+    certain = [r["certain_failure_step"] - a for r, a in labelled if a is not None]
     return {"false_alarm_rate": round(sum(a is not None for a in succ) / len(succ), 3) if succ else None,
             "recall": round(sum(a is not None for _, a in fails) / len(fails), 3) if fails else None,
             "recall_before_failure_step": round(sum(x > 0 for x in leads) / len(fails), 3) if fails else None,
             "median_lead_steps": float(np.median(leads)) if leads else None,
+            "labelled_failures": len(labelled),
+            "recall_before_certain": round(sum(x > 0 for x in certain) / len(labelled), 3) if labelled else None,
+            "median_lead_certain_steps": float(np.median(certain)) if certain else None,
             "failures": len(fails), "successes": len(succ)}
 
 
@@ -192,12 +259,21 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
         written.append(dest / f"failure_monitor_{task}.json")
         lines += [f"## {task}", "", f"{result['train_episodes']} training episodes, {result['test_episodes']} held out "
                   f"({sum(not r['success'] for r in task_rows if r['seed'] not in train)} failures); checkpoints: "
-                  f"{', '.join(sorted({r['label'] for r in task_rows}))}.", "",
-                  "| rule | false alarms (held out) | recall | alarm before the failure step | median lead (steps) |",
-                  "|---|---|---|---|---|"]
+                  f"{', '.join(sorted({r['label'] for r in task_rows}))}; episode limit: "
+                  f"{', '.join(str(n) for n in sorted({r.get('max_steps', EPISODE_STEPS) for r in task_rows}))} steps.", "",
+                  "| rule | false alarms (held out) | recall | alarm before the failure step | median lead (steps) "
+                  "| alarm before failure was certain | median lead to it (steps) |",
+                  "|---|---|---|---|---|---|---|"]
         for name, s in result["rules"].items():
             lines.append(f"| {name} | {s['false_alarm_rate']} | {s['recall']} | {s['recall_before_failure_step']} | "
-                         f"{s['median_lead_steps']} |")
+                         f"{s['median_lead_steps']} | {s['recall_before_certain']} | {s['median_lead_certain_steps']} |")
+        labelled = [r for r in task_rows if r["seed"] not in train and "certain_failure_step" in r]
+        if labelled:
+            gaps = [r["certain_failure_step"] - r["failure_step"] for r in labelled]
+            lines += ["", f"Failure certain (restart labels, every {RESTART_EVERY} steps) for {len(labelled)} held-out "
+                      f"failures: {sum(g > 0 for g in gaps)} recoverable past their failure step, median "
+                      f"{float(np.median(gaps))} steps later; replays that reproduced the episode: "
+                      f"{sum(r['replayed'] for r in labelled)} / {len(labelled)}."]
         curves = result["auroc_by_step"]
         steps = list(next(iter(curves.values())))
         lines += ["", "AUROC of \"this episode will fail\" among the episodes still running at step t:", "",

@@ -64,13 +64,20 @@ def _alarm(policy) -> bool:
 
 def run_episode(policy, preprocessor, postprocessor, env: AlohaTaskEnv, seed: int, max_steps: int = EPISODE_STEPS,
                 perturb: Perturb | None = None, on_action: OnAction | None = None,
-                override: Override | None = None) -> Episode:
+                override: Override | None = None, start: tuple[int, np.ndarray] | None = None) -> Episode:
     """One episode of `policy` in `env` from the seeded reset; it ends at success (as in
-    lerobot-eval) or after `max_steps`."""
+    lerobot-eval) or after `max_steps`. `start=(t0, physics_state)` continues an episode instead:
+    the simulation set to `physics_state` (`AlohaSimulator.get_state`) at step t0, the policy's
+    histories afresh; `steps` still counts from 0."""
     obs, _ = env.reset(seed=seed)
     policy.reset()
-    result = Episode(seed=seed, success=False, steps=0, max_reward=0.0)
-    for t in range(max_steps):
+    t0 = 0
+    if start is not None:
+        t0, state = start
+        env.sim.set_state(state)
+        obs = env.observation()
+    result = Episode(seed=seed, success=False, steps=t0, max_reward=0.0)
+    for t in range(t0, max_steps):
         if perturb is not None and perturb(t, env):
             obs = env.observation()
         start = time.perf_counter()

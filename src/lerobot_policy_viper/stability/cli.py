@@ -27,6 +27,7 @@ from .lyapunov import PAIRINGS
 from .layers import layer_pca_figure
 from .plots import plot_stability
 from .failure_eval import record as record_failures
+from .failure_eval import split_seeds
 from .failure_eval import write_report as failure_report
 from .monitor_eval import record_episodes
 from .monitor_eval import write_report as monitor_report
@@ -155,10 +156,10 @@ def failure(args) -> int:
             if task not in datasets:
                 raise ValueError(f"--checkpoint {spec}: no --dataset {task}=PATH.")
             seeds = held_out_seeds(args.seeds)
-            # failures of the seeds the report scores (its second half) get restart labels
+            # failures of the seeds the report scores get restart labels
             record_failures(path, task, datasets[task], seeds, args.kinds, args.step,
                             args.results, label, max_steps=args.steps, note=args.note,
-                            log=lambda line: print(line, flush=True), label_seeds=set(seeds[max(1, len(seeds) // 2):]))
+                            log=lambda line: print(line, flush=True), label_seeds=set(split_seeds(seeds)[1]))
     command, machine = _provenance()
     for path in failure_report(args.results, args.dest, target=args.false_alarms, command=command, machine=machine):
         print(f"wrote {path}")

@@ -48,6 +48,19 @@ def failure_step(rewards: list[float], success: bool) -> int | None:
     return last_rise + 1
 
 
+def _hooks(kind: str, perturb_step: int) -> tuple:
+    """The closed loop's (perturb, override) hooks for a perturbation kind ("none": no change)."""
+    p = None if kind == "none" else perturbation(kind, perturb_step)
+    return (lambda t, e: p.apply(e) if p and t == p.step else False), (lambda t, a: p.override(t, a) if p else a)
+
+
+def split_seeds(seeds, train_fraction: float = 0.5) -> tuple[list[int], list[int]]:
+    """(fit, scored): the first `train_fraction` of the sorted seeds fit the combination, the rest are scored."""
+    seeds = sorted(seeds)
+    n = max(1, int(len(seeds) * train_fraction))
+    return seeds[:n], seeds[n:]
+
+
 RESTART_EVERY = 50  # steps between the restarts that label when a failure became certain
 
 
@@ -102,14 +115,12 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
             for seed in seeds:
                 if (task, label, kind, seed) in done:
                     continue
-                p = None if kind == "none" else perturbation(kind, perturb_step)
-                ep = run_episode(policy, pre, post, env, seed, max_steps,
-                                 perturb=(lambda t, e: p.apply(e) if p and t == p.step else False),
-                                 override=(lambda t, a: p.override(t, a) if p else a))
+                perturb, override = _hooks(kind, perturb_step)
+                ep = run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=override)
                 monitor = policy.monitor
                 row = {"task": task, "label": label, "kind": kind, "seed": seed, "success": ep.success,
                        "steps": ep.steps, "max_steps": max_steps, "failure_step": failure_step(ep.rewards, ep.success),
-                       "max_reward": ep.max_reward, "perturb_step": None if p is None else perturb_step,
+                       "max_reward": ep.max_reward, "perturb_step": None if kind == "none" else perturb_step,
                        "plan_steps": list(monitor.plan_steps),
                        "signals": np.round(monitor.episode_signals(), 6).tolist(), "checkpoint": str(checkpoint),
                        "note": note}
@@ -127,11 +138,9 @@ def _label_certain_failures(policy, pre, post, env, task, label, perturb_step, r
     todo = [r for r in rows if r["task"] == task and r["label"] == label and not r["success"]
             and "certain_failure_step" not in r and (seeds is None or r["seed"] in seeds)]
     for r in todo:
-        p = None if r["kind"] == "none" else perturbation(r["kind"], perturb_step)
+        perturb, override = _hooks(r["kind"], perturb_step)
         r.update(certain_failure_step(policy, pre, post, env, r["seed"], r.get("max_steps", EPISODE_STEPS),
-                                      r["failure_step"],
-                                      perturb=(lambda t, e, p=p: p.apply(e) if p and t == p.step else False),
-                                      override=(lambda t, a, p=p: p.override(t, a) if p else a)))
+                                      r["failure_step"], perturb=perturb, override=override))
         log(f"{label} {r['kind']} seed {r['seed']}: failure certain at step {r['certain_failure_step']} "
             f"(failure step {r['failure_step']}, {r['restarts']} restarts, replayed: {r['replayed']})")
         tmp = results.with_suffix(".tmp")  # rewritten whole after each label: a crash loses nothing recorded
@@ -248,8 +257,7 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
     written = []
     for ax, task in zip(axes[0], tasks, strict=True):
         task_rows = [r for r in rows if r["task"] == task]
-        seeds = sorted({r["seed"] for r in task_rows})
-        train = set(seeds[: max(1, int(len(seeds) * train_fraction))])
+        train = set(split_seeds({r["seed"] for r in task_rows}, train_fraction)[0])
         try:
             result = evaluate(task_rows, train, target)
         except ValueError as err:

@@ -66,6 +66,14 @@ POLICIES = {
                   "--policy.optimizer_lr_backbone=3e-4"],
         "s_per_step": 3.0,
     },
+    # lr 3e-4 (backbone too) annealed to zero by a cosine over the run's `--steps` (the budget's
+    # step count), 25 warm-up steps: the constant 3e-4 learns sooner than 1e-4 and then stalls.
+    "viper_lr3e-4_cos": {
+        "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}", "--policy.optimizer_lr=3e-4",
+                  "--policy.optimizer_lr_backbone=3e-4", "--policy.scheduler=cosine_annealing_with_warmup",
+                  "--policy.scheduler_warmup_steps=25"],
+        "s_per_step": 3.1,
+    },
     # `windows_per_sample=4` at 4 samples per batch: the preset's 16 training windows per step from
     # 4 anchors, each distinct frame encoded once; lr 3e-4 (backbone too).
     "viper_g4_lr3e-4": {
@@ -79,6 +87,17 @@ POLICIES = {
         "flags": ["--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", *sizes.flags(sizes.ACT),
                   "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4", "--batch_size=32",
                   "--num_workers=2", "--seed=1000", "--log_freq=50", "--wandb.enable=false"],
+        "s_per_step": 1.4,
+    },
+    # ACT with the schedule of `viper_lr3e-4_cos` at ACT's own best rate (1e-4: the state track's
+    # search ranked 3e-4 below it): annealed to zero by a cosine over the run's `--steps`.
+    "act_cos": {
+        "flags": ["--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", *sizes.flags(sizes.ACT),
+                  "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4", "--batch_size=32",
+                  "--num_workers=2", "--seed=1000", "--log_freq=50", "--wandb.enable=false",
+                  "--use_policy_training_preset=false", "--optimizer.type=adamw", "--optimizer.lr=1e-4",
+                  "--optimizer.weight_decay=1e-4", "--optimizer.grad_clip_norm=10",
+                  "--scheduler.type=cosine_annealing_with_warmup", "--scheduler.num_warmup_steps=25"],
         "s_per_step": 1.4,
     },
 }

@@ -21,6 +21,7 @@ def main():
     ap.add_argument("--dataset", type=Path, default=None, help="the training data, to render as it was recorded")
     ap.add_argument("--task", default="TransferCube-v0")
     ap.add_argument("--seed", type=int, default=123)
+    ap.add_argument("--max-steps", type=int, default=None, help="stop the episode here (default: the task's limit)")
     args = ap.parse_args()
 
     policy = ViperPolicy.from_pretrained(args.checkpoint)
@@ -28,7 +29,8 @@ def main():
     # The env observes what the policy reads (camera + joints, or joints + object poses), rendered
     # as the dataset was; run_episode resets the policy's histories, feature cache and action queue.
     env = make_env(args.task, policy.config.input_features, Recording.read(args.dataset) if args.dataset else None)
-    episode = run_episode(policy, pre, post, env, seed=args.seed)
+    limit = {"max_steps": args.max_steps} if args.max_steps else {}
+    episode = run_episode(policy, pre, post, env, seed=args.seed, **limit)
     env.close()
     print(f"{'success' if episode.success else 'failure'} after {episode.steps} steps (max reward "
           f"{episode.max_reward:.0f}), {statistics.median(episode.ms_per_action):.1f} ms per action")

@@ -114,6 +114,8 @@ def evaluate(args, ckpt: Path, data: Path) -> tuple[dict, float]:
            f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={min(args.eval_episodes, 10)}",
            "--eval.use_async_envs=false",  # the envs are cheap; worker start-up is not
            f"--seed={args.eval_seed}", f"--output_dir={out}"]
+    if args.eval_steps:
+        cmd.append(f"--env.episode_length={args.eval_steps}")
     wall = run(cmd, args.out / "logs" / "eval.log")
     return json.loads((out / "eval_info.json").read_text()), wall
 
@@ -154,6 +156,8 @@ def main() -> int:
     ap.add_argument("--image-size", default=None, help="HxW of the camera, 'none' for state input (default: the preset's)")
     ap.add_argument("--steps", type=int, default=None, help="override the preset's training steps")
     ap.add_argument("--eval-episodes", type=int, default=50)
+    ap.add_argument("--eval-steps", type=int, default=None,
+                    help="steps per evaluation episode (default: the task's limit; fewer only for a smoke run)")
     ap.add_argument("--seed", type=int, default=0, help="first demonstration seed")
     ap.add_argument("--eval-seed", type=int, default=100_000, help="first evaluation seed (held out)")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: outputs/demo[_pixels])")
@@ -169,11 +173,12 @@ def main() -> int:
     data, t_rec = record(args)
     ckpt, t_train = train(args, data)
     info, t_eval = evaluate(args, ckpt, data)
-    ms, params = ms_per_action(ckpt, args.task, data)
+    ms, params = ms_per_action(ckpt, args.task, data, steps=min(200, args.eval_steps or 200))
     agg = info["overall"] if "overall" in info else info["aggregated"]
     success = agg["pc_success"]
     summary = {"task": args.task, "preset": args.preset, "config": relative(args.config), "success_rate_pct": success,
-               "eval_episodes": args.eval_episodes, "eval_seed": args.eval_seed, "ms_per_action": round(ms, 2),
+               "eval_episodes": args.eval_episodes, "eval_steps": args.eval_steps or "the task's limit",
+               "eval_seed": args.eval_seed, "ms_per_action": round(ms, 2),
                "params": params, "wall_s": {"record": round(t_rec), "train": round(t_train), "eval": round(t_eval),
                                             "total": round(time.perf_counter() - start)},
                "checkpoint": relative(ckpt), "eval_videos": relative(args.out / "eval" / "videos"),

@@ -335,7 +335,10 @@ def test_stage_counts_read_lerobot_evals_per_episode_max_rewards():
 def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch):
     small = tuple(f"--policy.{k}={v}" for k, v in {**SMALL, "image_target_steps": "[4,8]"}.items())
     spec = PolicySpec("tiny", {"tiny": ("--policy.type=viper", *small, "--batch_size=4", "--num_workers=0")},
-                      eval_modes={"mu1": (), "mu4": ("--policy.n_action_steps=4",)}, s_per_step={"tiny": 0.5})
+                      # 60-step episodes: the harness is under test here, not the policy
+                      eval_modes={"mu1": ("--env.episode_length=60",),
+                                  "mu4": ("--policy.n_action_steps=4", "--env.episode_length=60")},
+                      s_per_step={"tiny": 0.5})
     monkeypatch.setitem(POLICIES, "tiny", spec)
     monkeypatch.setitem(grid_mod.TRACKS, "tiny", Track("tiny", None, budget_min=0.3, marks_min=(0.15, 0.3),
                                                        save_min=0.1, eval_min=0.5))

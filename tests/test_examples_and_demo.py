@@ -15,7 +15,7 @@ pytestmark = pytest.mark.slow  # every test here runs real command lines
 def demo_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
     cmd = [sys.executable, ROOT / "scripts" / "demo.py", "--episodes", "2", "--steps", "3", "--eval-episodes", "1",
-           "--out", out]
+           "--eval-steps", "40", "--out", out]
     return out, cmd, run(cmd)
 
 
@@ -23,7 +23,7 @@ def test_demo_pipeline_at_toy_scale(demo_run):
     out, _, proc = demo_run
     summary = json.loads((out / "summary.json").read_text())
     assert 0.0 <= summary["success_rate_pct"] <= 100.0 and summary["eval_episodes"] == 1
-    assert summary["ms_per_action"] > 0 and summary["params"] > 1e6
+    assert summary["ms_per_action"] > 0 and summary["params"] > 1e6 and summary["eval_steps"] == 40
     assert Path(summary["checkpoint"], "model.safetensors").is_file()
     assert (out / "eval" / "eval_info.json").is_file() and (out / "logs" / "train.log").is_file()
     assert "== Viper demo ==" in proc.stdout and "success rate" in proc.stdout
@@ -42,8 +42,9 @@ def test_examples_record_train_and_control_loop(tmp_path):
     run([sys.executable, ROOT / "examples" / "record_dataset.py", "--task", "TransferCube-v0", "--episodes", "1",
          "--root", data, "--image-size", "48", "64"])
     run([sys.executable, ROOT / "examples" / "train_from_python.py", "--root", data, "--steps", "2", "--out", ckpt])
-    proc = run([sys.executable, ROOT / "examples" / "control_loop.py", "--checkpoint", ckpt, "--dataset", data])
-    assert "success" in proc.stdout or "failure" in proc.stdout
+    proc = run([sys.executable, ROOT / "examples" / "control_loop.py", "--checkpoint", ckpt, "--dataset", data,
+                "--max-steps", "40"])
+    assert "failure after 40 steps" in proc.stdout
 
 
 def test_train_from_python_example_gets_the_sparse_camera_window(tmp_path):
@@ -84,11 +85,10 @@ def test_presets_parse_with_lerobot(tmp_path):
             "from lerobot.utils.import_utils import register_third_party_plugins; register_third_party_plugins(); "
             "import lerobot_policy_viper; "
             "from lerobot.configs import parser; "
-            "cfg = draccus.parse(TrainPipelineConfig, sys.argv[1], args=[]); "
-            "print(cfg.policy.type, cfg.steps, cfg.batch_size)")
-    for preset in sorted((ROOT / "configs").glob("*.json")):
-        proc = run([sys.executable, "-c", code, preset])
-        assert proc.stdout.startswith("viper"), preset
+            "[print(p, draccus.parse(TrainPipelineConfig, p, args=[]).policy.type) for p in sys.argv[1:]]")
+    presets = sorted((ROOT / "configs").glob("*.json"))  # one interpreter parses them all (an import costs ~15 s)
+    proc = run([sys.executable, "-c", code, *presets])
+    assert len(presets) >= 4 and all(f"{p} viper" in proc.stdout.splitlines() for p in presets), proc.stdout
 
 
 def test_act_and_diffusion_train_and_evaluate_in_the_same_harness(tmp_path):

@@ -23,6 +23,8 @@ def main():
     ap.add_argument("--seed", type=int, default=123)
     ap.add_argument("--max-steps", type=int, default=None, help="stop the episode here (default: the task's limit)")
     args = ap.parse_args()
+    if args.max_steps is not None and args.max_steps < 1:
+        ap.error(f"--max-steps must be >= 1, got {args.max_steps}")
 
     policy = ViperPolicy.from_pretrained(args.checkpoint)
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(args.checkpoint))

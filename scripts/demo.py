@@ -163,6 +163,8 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: outputs/demo[_pixels])")
     ap.add_argument("--fresh", action="store_true", help="redo every stage")
     args = ap.parse_args()
+    if args.eval_steps is not None and args.eval_steps < 1:
+        ap.error(f"--eval-steps must be >= 1, got {args.eval_steps}")
     preset = PRESETS[args.preset]
     args.config = args.config or str(preset["config"])
     args.image_size = args.image_size or preset["image_size"]

@@ -47,6 +47,14 @@ def test_examples_record_train_and_control_loop(tmp_path):
     assert "failure after 40 steps" in proc.stdout
 
 
+def test_smoke_limits_below_one_are_refused(tmp_path):
+    for script, flag in ((ROOT / "scripts" / "demo.py", "--eval-steps"), (ROOT / "examples" / "control_loop.py", "--max-steps")):
+        proc = run([sys.executable, script, "--checkpoint" if "control" in script.name else "--out", tmp_path, flag, "0"],
+                   check=False)
+        assert proc.returncode == 2 and f"{flag} must be >= 1, got 0" in proc.stderr, proc.stderr[-2000:]
+    assert list(tmp_path.iterdir()) == []  # nothing started
+
+
 def test_train_from_python_example_gets_the_sparse_camera_window(tmp_path):
     """The example binds LeRobot's names before anything else; its windows must still be Viper's
     per-modality ones (10 camera frames, not the dense 100), whatever the import order."""

@@ -47,55 +47,52 @@ MARKS_MIN = (10, 20, 30, 45, 60)
 
 # CPU-sized configs, stated in the results. Viper: the camera preset; ACT: width 256, 4 encoder
 # layers, ResNet-18 from scratch (no download), its default chunk of 100 executed whole.
+PIXELS_PRESET = f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}"
+LR_3E4 = ("--policy.optimizer_lr=3e-4", "--policy.optimizer_lr_backbone=3e-4")
+ACT_FLAGS = ("--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", *sizes.flags(sizes.ACT),
+             "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4", "--batch_size=32",
+             "--num_workers=2", "--seed=1000", "--log_freq=50", "--wandb.enable=false")
 POLICIES = {
     "viper": {
-        "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}"],
+        "flags": [PIXELS_PRESET],
         "s_per_step": 2.4,
     },
     # The ablation of `image_token_pool=2` (layer4 map 3x4 -> 2x2 tokens per frame at 96x128),
     # one factor against the preset's run 2 (NCHW backbone then, so NCHW here too); compare at equal steps.
     "viper_pool2": {
-        "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}", "--policy.image_token_pool=2",
+        "flags": [PIXELS_PRESET, "--policy.image_token_pool=2",
                   "--policy.backbone_channels_last=false"],
         "s_per_step": 2.4,
     },
     # One change against the preset: lr 3e-4 (backbone too), the state track's best rate; the
     # single-change half of the `viper_g4_lr3e-4` ablation.
     "viper_lr3e-4": {
-        "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}", "--policy.optimizer_lr=3e-4",
-                  "--policy.optimizer_lr_backbone=3e-4"],
+        "flags": [PIXELS_PRESET, *LR_3E4],
         "s_per_step": 3.0,
     },
     # lr 3e-4 (backbone too) annealed to zero by a cosine over the run's `--steps` (the budget's
     # step count), 25 warm-up steps: the constant 3e-4 learns sooner than 1e-4 and then stalls.
     "viper_lr3e-4_cos": {
-        "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}", "--policy.optimizer_lr=3e-4",
-                  "--policy.optimizer_lr_backbone=3e-4", "--policy.scheduler=cosine_annealing_with_warmup",
+        "flags": [PIXELS_PRESET, *LR_3E4, "--policy.scheduler=cosine_annealing_with_warmup",
                   "--policy.scheduler_warmup_steps=25"],
         "s_per_step": 3.1,
     },
     # `windows_per_sample=4` at 4 samples per batch: the preset's 16 training windows per step from
     # 4 anchors, each distinct frame encoded once; lr 3e-4 (backbone too).
     "viper_g4_lr3e-4": {
-        "flags": [f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}", "--policy.windows_per_sample=4",
-                  "--batch_size=4", "--policy.optimizer_lr=3e-4", "--policy.optimizer_lr_backbone=3e-4"],
+        "flags": [PIXELS_PRESET, "--policy.windows_per_sample=4", "--batch_size=4", *LR_3E4],
         "s_per_step": 3.0,
     },
     # ACT at the CPU size (`bench.sizes`: chunk 50 executed whole; the runs before 2026-12-17
     # trained LeRobot's default chunk of 100, said in the results README).
     "act": {
-        "flags": ["--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", *sizes.flags(sizes.ACT),
-                  "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4", "--batch_size=32",
-                  "--num_workers=2", "--seed=1000", "--log_freq=50", "--wandb.enable=false"],
+        "flags": [*ACT_FLAGS],
         "s_per_step": 1.4,
     },
     # ACT with the schedule of `viper_lr3e-4_cos` at ACT's own best rate (1e-4: the state track's
     # search ranked 3e-4 below it): annealed to zero by a cosine over the run's `--steps`.
     "act_cos": {
-        "flags": ["--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", *sizes.flags(sizes.ACT),
-                  "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4", "--batch_size=32",
-                  "--num_workers=2", "--seed=1000", "--log_freq=50", "--wandb.enable=false",
-                  "--use_policy_training_preset=false", "--optimizer.type=adamw", "--optimizer.lr=1e-4",
+        "flags": [*ACT_FLAGS, "--use_policy_training_preset=false", "--optimizer.type=adamw", "--optimizer.lr=1e-4",
                   "--optimizer.weight_decay=1e-4", "--optimizer.grad_clip_norm=10",
                   "--scheduler.type=cosine_annealing_with_warmup", "--scheduler.num_warmup_steps=25"],
         "s_per_step": 1.4,

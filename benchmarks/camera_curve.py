@@ -52,6 +52,12 @@ LR_3E4 = ("--policy.optimizer_lr=3e-4", "--policy.optimizer_lr_backbone=3e-4")
 ACT_FLAGS = ("--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", *sizes.flags(sizes.ACT),
              "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4", "--batch_size=32",
              "--num_workers=2", "--seed=1000", "--log_freq=50", "--wandb.enable=false")
+VIPER_COSINE = ("--policy.scheduler=cosine_annealing_with_warmup", "--policy.scheduler_warmup_steps=25")
+# ACT's own AdamW settings with the same schedule (its training preset has no scheduler field).
+ACT_COSINE = ("--use_policy_training_preset=false", "--optimizer.type=adamw", "--optimizer.lr=1e-4",
+              "--optimizer.weight_decay=1e-4", "--optimizer.grad_clip_norm=10",
+              "--scheduler.type=cosine_annealing_with_warmup", "--scheduler.num_warmup_steps=25")
+BF16 = "--policy.use_amp=true"  # bf16 autocast in training
 POLICIES = {
     "viper": {
         "flags": [PIXELS_PRESET],
@@ -73,9 +79,14 @@ POLICIES = {
     # lr 3e-4 (backbone too) annealed to zero by a cosine over the run's `--steps` (the budget's
     # step count), 25 warm-up steps: the constant 3e-4 learns sooner than 1e-4 and then stalls.
     "viper_lr3e-4_cos": {
-        "flags": [PIXELS_PRESET, *LR_3E4, "--policy.scheduler=cosine_annealing_with_warmup",
-                  "--policy.scheduler_warmup_steps=25"],
+        "flags": [PIXELS_PRESET, *LR_3E4, *VIPER_COSINE],
         "s_per_step": 3.1,
+    },
+    # The same under bf16 autocast (`--policy.use_amp=true`), for CPUs with bf16 in hardware
+    # (AVX512-BF16 or AMX); evaluation stays fp32 for every run.
+    "viper_lr3e-4_cos_bf16": {
+        "flags": [PIXELS_PRESET, *LR_3E4, *VIPER_COSINE, BF16],
+        "s_per_step": 1.6,
     },
     # `windows_per_sample=4` at 4 samples per batch: the preset's 16 training windows per step from
     # 4 anchors, each distinct frame encoded once; lr 3e-4 (backbone too).
@@ -92,10 +103,13 @@ POLICIES = {
     # ACT with the schedule of `viper_lr3e-4_cos` at ACT's own best rate (1e-4: the state track's
     # search ranked 3e-4 below it): annealed to zero by a cosine over the run's `--steps`.
     "act_cos": {
-        "flags": [*ACT_FLAGS, "--use_policy_training_preset=false", "--optimizer.type=adamw", "--optimizer.lr=1e-4",
-                  "--optimizer.weight_decay=1e-4", "--optimizer.grad_clip_norm=10",
-                  "--scheduler.type=cosine_annealing_with_warmup", "--scheduler.num_warmup_steps=25"],
+        "flags": [*ACT_FLAGS, *ACT_COSINE],
         "s_per_step": 1.4,
+    },
+    # `act_cos` under bf16 autocast, the change `viper_lr3e-4_cos_bf16` makes to Viper's run.
+    "act_cos_bf16": {
+        "flags": [*ACT_FLAGS, *ACT_COSINE, BF16],
+        "s_per_step": 1.1,
     },
 }
 
@@ -215,7 +229,8 @@ def evaluate(args) -> None:
         cmd = [str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=viper_aloha",
                f"--env.task={TASK}", "--env.obs_type=pixels_agent_pos", f"--env.recording={data_dir(args.out)}",
                f"--eval.n_episodes={args.episodes}", f"--eval.batch_size={args.eval_batch}",
-               "--eval.use_async_envs=false", f"--seed={EVAL_SEED}", f"--output_dir={out}"]
+               "--eval.use_async_envs=false", "--policy.use_amp=false",  # fp32 inference for every run
+               f"--seed={EVAL_SEED}", f"--output_dir={out}"]
         out.parent.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
         with open(out.parent / f"{name}_{step:06d}.log", "wb") as log:

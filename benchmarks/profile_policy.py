@@ -21,7 +21,10 @@ the whole model, in place; stages are not split there, hooks would break its gra
 FrozenBatchNorm2d, random weights since nothing is downloaded; ACT always uses FrozenBatchNorm2d),
 "token_pool2" (Viper only: `image_token_pool=2`, 2x2 layer4 cells averaged into one image token),
 "mha_fastpath" (Viper only: PyTorch's fused inference path of `nn.TransformerEncoderLayer` left on,
-as before `sdpa_attention`; it shows in "action_unhooked" only, hooks switch it off).
+as before `sdpa_attention`; it shows in "action_unhooked" only, hooks switch it off),
+"torch_dropout" (Viper only: PyTorch's own `nn.TransformerEncoderLayer`, whose training-time
+dropout draws Bernoulli masks and sends the attention down its unfused path: the layer before
+`transformer.py`'s CPU masks; eval mode is the same in both).
 Variants combine with "+" ("compile+token_pool2"); ACT runs a combination without its Viper-only
 parts (or not at all where nothing is left). Usage:
 

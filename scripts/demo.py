@@ -87,7 +87,7 @@ def record(args) -> tuple[Path, float]:
 def train(args, data: Path) -> tuple[Path, float]:
     out = args.out / "train"
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
-    settings = {"config": Path(args.config).read_text(), "data": str(data), "steps": args.steps,
+    settings = {"config": Path(args.config).read_text(), "data": str(data), "steps": args.steps, "bf16": args.bf16,
                 "dataset_mtime": (data / "meta" / "info.json").stat().st_mtime}
     stamp = args.out / "train.settings.json"
     if ckpt.is_dir() and stamp_matches(stamp, settings) and not args.fresh:
@@ -98,6 +98,8 @@ def train(args, data: Path) -> tuple[Path, float]:
            f"--output_dir={out}", "--policy.device=cpu"]
     if args.steps:
         cmd.append(f"--steps={args.steps}")
+    if args.bf16:
+        cmd.append("--policy.use_amp=true")
     wall = run(cmd, args.out / "logs" / "train.log")
     stamp.write_text(json.dumps(settings))
     return ckpt, wall
@@ -111,8 +113,9 @@ def evaluate(args, ckpt: Path, data: Path) -> tuple[dict, float]:
     obs_type = obs_type_for(json.loads((ckpt / "config.json").read_text())["input_features"])
     cmd = [str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=viper_aloha",
            f"--env.task={args.task}", f"--env.obs_type={obs_type}", f"--env.recording={data}",
-           f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={min(args.eval_episodes, 10)}",
+           f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={min(args.eval_episodes, args.eval_batch)}",
            "--eval.use_async_envs=false",  # the envs are cheap; worker start-up is not
+           "--policy.use_amp=false",  # inference in fp32 whatever the training used
            f"--seed={args.eval_seed}", f"--output_dir={out}"]
     if args.eval_steps:
         cmd.append(f"--env.episode_length={args.eval_steps}")
@@ -140,6 +143,13 @@ def ms_per_action(ckpt: Path, task: str, data: Path, steps: int = 200) -> tuple[
     return statistics.median(times), params
 
 
+def native_bf16() -> bool:
+    """Whether this CPU computes bf16 in hardware (AVX512-BF16 or AMX), where autocast pays."""
+    import torch
+
+    return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+
+
 def relative(path) -> str:
     """A path relative to the project where it lies inside it (results never name this machine's paths)."""
     path = Path(path).resolve()
@@ -155,7 +165,10 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=50, help="demonstrations to record")
     ap.add_argument("--image-size", default=None, help="HxW of the camera, 'none' for state input (default: the preset's)")
     ap.add_argument("--steps", type=int, default=None, help="override the preset's training steps")
+    ap.add_argument("--bf16", choices=("auto", "on", "off"), default="auto",
+                    help="train under bf16 autocast (--policy.use_amp=true); auto: where the CPU has bf16 in hardware")
     ap.add_argument("--eval-episodes", type=int, default=50)
+    ap.add_argument("--eval-batch", type=int, default=50, help="episodes run side by side in lerobot-eval")
     ap.add_argument("--eval-steps", type=int, default=None,
                     help="steps per evaluation episode (default: the task's limit; fewer only for a smoke run)")
     ap.add_argument("--seed", type=int, default=0, help="first demonstration seed")
@@ -165,6 +178,9 @@ def main() -> int:
     args = ap.parse_args()
     if args.eval_steps is not None and args.eval_steps < 1:
         ap.error(f"--eval-steps must be >= 1, got {args.eval_steps}")
+    if args.eval_batch < 1:
+        ap.error(f"--eval-batch must be >= 1, got {args.eval_batch}")
+    args.bf16 = args.bf16 == "on" or (args.bf16 == "auto" and native_bf16())
     preset = PRESETS[args.preset]
     args.config = args.config or str(preset["config"])
     args.image_size = args.image_size or preset["image_size"]
@@ -180,7 +196,7 @@ def main() -> int:
     success = agg["pc_success"]
     summary = {"task": args.task, "preset": args.preset, "config": relative(args.config), "success_rate_pct": success,
                "eval_episodes": args.eval_episodes, "eval_steps": args.eval_steps or "the task's limit",
-               "eval_seed": args.eval_seed, "ms_per_action": round(ms, 2),
+               "eval_seed": args.eval_seed, "bf16_training": args.bf16, "ms_per_action": round(ms, 2),
                "params": params, "wall_s": {"record": round(t_rec), "train": round(t_train), "eval": round(t_eval),
                                             "total": round(time.perf_counter() - start)},
                "checkpoint": relative(ckpt), "eval_videos": relative(args.out / "eval" / "videos"),

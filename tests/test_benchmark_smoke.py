@@ -28,7 +28,7 @@ def written(path) -> dict:
     ("bench_real_robot", ["--steps", "3", "--note", "smoke test"]),
     ("bench_inference", ["--presets", "camera", "--variants", "shipped", "onnx", "act", "--rounds", "1", "--steps", "1",
                          "--note", "smoke test"]),
-    ("profile_policy", ["--presets", "state", "--variants", "fp32", "--train-repeats", "1", "--infer-steps", "1",
+    ("profile_policy", ["--presets", "state", "--variants", "fp32", "torch_dropout", "--train-repeats", "1", "--infer-steps", "1",
                         "--note", "smoke test"]),
     ("bench_import", ["--repeats", "1", "--note", "smoke test"]),
     ("profile_onnx", ["--presets", "state", "--calls", "1", "--note", "smoke test"]),

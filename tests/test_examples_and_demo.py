@@ -27,6 +27,8 @@ def test_demo_pipeline_at_toy_scale(demo_run):
     assert Path(summary["checkpoint"], "model.safetensors").is_file()
     assert (out / "eval" / "eval_info.json").is_file() and (out / "logs" / "train.log").is_file()
     assert "== Viper demo ==" in proc.stdout and "success rate" in proc.stdout
+    amp = "--policy.use_amp=true" in proc.stdout  # the stage's command line is printed
+    assert summary["bf16_training"] is amp
 
 
 def test_demo_second_run_reuses_dataset_and_policy(demo_run):
@@ -48,7 +50,8 @@ def test_examples_record_train_and_control_loop(tmp_path):
 
 
 def test_smoke_limits_below_one_are_refused(tmp_path):
-    for script, flag in ((ROOT / "scripts" / "demo.py", "--eval-steps"), (ROOT / "examples" / "control_loop.py", "--max-steps")):
+    demo, control = ROOT / "scripts" / "demo.py", ROOT / "examples" / "control_loop.py"
+    for script, flag in ((demo, "--eval-steps"), (demo, "--eval-batch"), (control, "--max-steps")):
         proc = run([sys.executable, script, "--checkpoint" if "control" in script.name else "--out", tmp_path, flag, "0"],
                    check=False)
         assert proc.returncode == 2 and f"{flag} must be >= 1, got 0" in proc.stderr, proc.stderr[-2000:]

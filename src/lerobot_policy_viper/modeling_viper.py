@@ -26,6 +26,7 @@ from torchvision.ops.misc import FrozenBatchNorm2d
 
 from . import hub
 from .configuration_viper import ViperConfig
+from .transformer import EncoderLayer
 
 
 # --------------------------------------------------------------------------- building blocks
@@ -119,7 +120,7 @@ NORM_LAYERS = {"frozen_batch_norm": FrozenBatchNorm2d, "batch_norm": nn.BatchNor
 
 
 def transformer_layer(config: ViperConfig) -> nn.TransformerEncoderLayer:
-    return nn.TransformerEncoderLayer(
+    return EncoderLayer(
         d_model=config.dim_model,
         nhead=config.n_heads,
         dim_feedforward=config.dim_feedforward,

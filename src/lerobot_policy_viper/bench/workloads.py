@@ -7,6 +7,7 @@ observations of the right shapes."""
 import argparse
 
 import torch
+from torch import nn
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy
@@ -25,8 +26,9 @@ PRESETS = {
     "camera": ((96, 128), 16, SMALL, SMALL_ACT),
     "paper": ((480, 640), 2, {}, {}),
 }
-VARIANTS = ("fp32", "nchw", "channels_last", "bf16", "compile", "frozen_stem", "token_pool2", "mha_fastpath")
-VIPER_ONLY = ("nchw", "frozen_stem", "token_pool2", "mha_fastpath")
+VARIANTS = ("fp32", "nchw", "channels_last", "bf16", "compile", "frozen_stem", "token_pool2", "mha_fastpath",
+            "torch_dropout")
+VIPER_ONLY = ("nchw", "frozen_stem", "token_pool2", "mha_fastpath", "torch_dropout")
 IMAGE_ONLY = ("nchw", "channels_last", "frozen_stem", "token_pool2")  # nothing to vary without images
 ENV_DIM = 7
 
@@ -67,9 +69,22 @@ def make(kind, image, overrides, variant="fp32", device="cpu"):
         if "token_pool2" in parts:
             cfg.image_token_pool = 2
         cfg.backbone_channels_last = "nchw" not in parts
-        return ViperPolicy(cfg).to(device)
+        policy = ViperPolicy(cfg)
+        if "torch_dropout" in parts:  # PyTorch's own layer (Bernoulli masks), the code before transformer.py
+            for i, layer in enumerate(policy.model.layers):
+                policy.model.layers[i] = torch_layer(layer)
+        return policy.to(device)
     return ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, device=device,
                                **{"pretrained_backbone_weights": None, **overrides})).to(device)
+
+
+def torch_layer(layer: nn.TransformerEncoderLayer) -> nn.TransformerEncoderLayer:
+    """`nn.TransformerEncoderLayer` of `layer`'s sizes and weights."""
+    attn = layer.self_attn
+    ref = nn.TransformerEncoderLayer(attn.embed_dim, attn.num_heads, layer.linear1.out_features, layer.dropout.p,
+                                     activation=layer.activation, batch_first=True, norm_first=layer.norm_first)
+    ref.load_state_dict(layer.state_dict())
+    return ref
 
 
 def observation(image, generator) -> dict:

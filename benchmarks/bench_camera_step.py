@@ -4,9 +4,11 @@ workers), beside the speed probe, on the CPU model of the day.
 
     .venv/bin/python benchmarks/bench_camera_step.py --data outputs/bench/data/TransferCube-v0_cam96x128 \\
         [--steps 30] [--policies viper act] [--variant viper_g4 "--policy.windows_per_sample=4 --batch_size=4"] \\
+        [--act-variant act_bf16 "--policy.use_amp=true"] \\
         [--note "nothing else running"]
 
-`--variant NAME FLAGS` adds a run of the camera track's Viper with FLAGS appended (repeatable).
+`--variant NAME FLAGS` adds a run of the camera track's Viper with FLAGS appended (repeatable),
+`--act-variant NAME FLAGS` one of its ACT.
 Per-window figures divide a step by batch x `windows_per_sample` (the training windows it trains).
 
 The camera cells of `viper-bench` and `benchmarks/camera_curve.py` ran the same presets at very
@@ -88,6 +90,8 @@ def main() -> None:
                                                                               if "camera" in POLICIES[p].flags])
     ap.add_argument("--variant", nargs=2, action="append", default=[], metavar=("NAME", "FLAGS"),
                     help="also train the camera track's Viper with FLAGS appended, recorded as NAME")
+    ap.add_argument("--act-variant", nargs=2, action="append", default=[], metavar=("NAME", "FLAGS"),
+                    help="the same for the camera track's ACT")
     ap.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args()
@@ -101,10 +105,11 @@ def main() -> None:
     for policy in args.policies:
         policies[policy] = train_steps(policy, args.data.resolve(), args.steps, args.log_freq)
         print(policy, {k: v for k, v in policies[policy].items() if k != "command"}, flush=True)
-    for name, flags in args.variant:
-        policies[name] = {**train_steps("viper", args.data.resolve(), args.steps, args.log_freq, tuple(flags.split())),
-                          "flags": flags}
-        print(name, {k: v for k, v in policies[name].items() if k != "command"}, flush=True)
+    for base, variants in (("viper", args.variant), ("act", args.act_variant)):
+        for name, flags in variants:
+            policies[name] = {**train_steps(base, args.data.resolve(), args.steps, args.log_freq, tuple(flags.split())),
+                              "flags": flags}
+            print(name, {k: v for k, v in policies[name].items() if k != "command"}, flush=True)
     line = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "machine": machine(),
             "cpu": cpu_key(machine_info()), "commit": commit(), "note": args.note, "probes": probes,
             "data": str(args.data), "steps": args.steps, "policies": policies,

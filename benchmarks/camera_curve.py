@@ -54,9 +54,13 @@ ACT_FLAGS = ("--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=f
              "--num_workers=2", "--seed=1000", "--log_freq=50", "--wandb.enable=false")
 VIPER_COSINE = ("--policy.scheduler=cosine_annealing_with_warmup", "--policy.scheduler_warmup_steps=25")
 # ACT's own AdamW settings with the same schedule (its training preset has no scheduler field).
-ACT_COSINE = ("--use_policy_training_preset=false", "--optimizer.type=adamw", "--optimizer.lr=1e-4",
-              "--optimizer.weight_decay=1e-4", "--optimizer.grad_clip_norm=10",
-              "--scheduler.type=cosine_annealing_with_warmup", "--scheduler.num_warmup_steps=25")
+def act_cosine(lr: str = "1e-4") -> tuple[str, ...]:
+    return ("--use_policy_training_preset=false", "--optimizer.type=adamw", f"--optimizer.lr={lr}",
+            "--optimizer.weight_decay=1e-4", "--optimizer.grad_clip_norm=10",
+            "--scheduler.type=cosine_annealing_with_warmup", "--scheduler.num_warmup_steps=25")
+
+
+ACT_COSINE = act_cosine()
 BF16 = "--policy.use_amp=true"  # bf16 autocast in training
 POLICIES = {
     "viper": {
@@ -109,6 +113,13 @@ POLICIES = {
     # `act_cos` under bf16 autocast, the change `viper_lr3e-4_cos_bf16` makes to Viper's run.
     "act_cos_bf16": {
         "flags": [*ACT_FLAGS, *ACT_COSINE, BF16],
+        "s_per_step": 1.1,
+    },
+    # The camera track's learning-rate search for ACT: `act_cos_bf16` at 3e-4, backbone included
+    # (ACT's backbone parameter group takes `optimizer_lr_backbone` even without the policy preset).
+    "act_lr3e-4_cos_bf16": {
+        "flags": [*(f.replace("lr=1e-4", "lr=3e-4").replace("lr_backbone=1e-4", "lr_backbone=3e-4") for f in ACT_FLAGS),
+                  *act_cosine("3e-4"), BF16],
         "s_per_step": 1.1,
     },
 }

@@ -3,12 +3,12 @@ through the benchmark's own lerobot-train command lines (`viper-bench`'s flags, 
 workers), beside the speed probe, on the CPU model of the day.
 
     .venv/bin/python benchmarks/bench_camera_step.py --data outputs/bench/data/TransferCube-v0_cam96x128 \\
-        [--steps 30] [--policies viper act] [--variant viper_g4 "--policy.windows_per_sample=4 --batch_size=4"] \\
-        [--act-variant act_bf16 "--policy.use_amp=true"] \\
+        [--steps 30] [--policies viper act] [--variant "viper_g4 --policy.windows_per_sample=4 --batch_size=4"] \\
+        [--act-variant "act_bf16 --policy.use_amp=true"] \\
         [--note "nothing else running"]
 
-`--variant NAME FLAGS` adds a run of the camera track's Viper with FLAGS appended (repeatable),
-`--act-variant NAME FLAGS` one of its ACT.
+`--variant "NAME FLAGS"` (one quoted argument) adds a run of the camera track's Viper with FLAGS
+appended, recorded as NAME (repeatable); `--act-variant "NAME FLAGS"` one of its ACT.
 Per-window figures divide a step by batch x `windows_per_sample` (the training windows it trains).
 
 The camera cells of `viper-bench` and `benchmarks/camera_curve.py` ran the same presets at very
@@ -56,6 +56,14 @@ def windows_per_sample(flags: list[str]) -> int:
     return int(last_flag(flags, "policy.windows_per_sample") or 1)
 
 
+def variant(text: str) -> tuple[str, str]:
+    """ "NAME FLAGS..." (one argument, so that argparse never reads a flag as its own option) -> (NAME, FLAGS)."""
+    name, _, flags = text.strip().partition(" ")
+    if not name or not flags.strip():
+        raise argparse.ArgumentTypeError(f"expected \"NAME FLAGS\", got {text!r}")
+    return name, flags.strip()
+
+
 def train_steps(policy: str, data: Path, steps: int, log_freq: int, extra: tuple[str, ...] = ()) -> dict:
     """`steps` training steps of `policy`'s camera-track command line (with `extra` flags
     appended); its mean step time."""
@@ -88,9 +96,9 @@ def main() -> None:
     ap.add_argument("--log-freq", type=int, default=5, help="LeRobot's log window (steps); the first is dropped")
     ap.add_argument("--policies", nargs="+", default=["viper", "act"], choices=[p for p in POLICIES
                                                                               if "camera" in POLICIES[p].flags])
-    ap.add_argument("--variant", nargs=2, action="append", default=[], metavar=("NAME", "FLAGS"),
+    ap.add_argument("--variant", type=variant, action="append", default=[], metavar='"NAME FLAGS"',
                     help="also train the camera track's Viper with FLAGS appended, recorded as NAME")
-    ap.add_argument("--act-variant", nargs=2, action="append", default=[], metavar=("NAME", "FLAGS"),
+    ap.add_argument("--act-variant", type=variant, action="append", default=[], metavar='"NAME FLAGS"',
                     help="the same for the camera track's ACT")
     ap.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     ap.add_argument("--out", type=Path, default=OUT)

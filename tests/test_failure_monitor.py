@@ -10,8 +10,8 @@ from helpers import small_config
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
 from lerobot_policy_viper.modeling_viper import ViperPolicy
-from lerobot_policy_viper.stability.failure_monitor import (SIGNALS, Combination, FailureMonitor, action_range,
-                                                            features, fit_combination)
+from lerobot_policy_viper.stability.failure_monitor import (SIGNALS, SIGNALS_V1, Combination, FailureMonitor, Progress,
+                                                            action_range, features, fit_combination, reference_states)
 
 S = 14
 
@@ -83,6 +83,77 @@ def test_the_policy_feeds_the_monitor_at_every_replan(mu):
     assert policy.monitor.signals == [] and policy.monitor.alarm is False
 
 
+def demonstration(length=120, s=S):
+    """A smooth proprio trajectory that keeps moving (no two rows alike)."""
+    t = np.arange(length)[:, None] / 20.0
+    return np.concatenate([np.sin(t + np.arange(s)[None] * 0.3), t / 3], axis=1)[:, :s]
+
+
+def test_progress_lag_is_zero_on_the_demonstration_and_grows_by_a_step_per_stalled_step():
+    demo = demonstration()
+    progress = Progress([demo, demo + 0.01])
+    lags = [progress.update(torch.tensor(demo[t])[None].float(), t)[0] for t in range(60)]
+    assert max(abs(x) for x in lags) <= 1.0  # following the expert at its own pace
+    stalled = [progress.update(torch.tensor(demo[59])[None].float(), t)[0] for t in range(60, 90)]
+    assert stalled == pytest.approx(list(range(1, 31)), abs=1.0)  # stuck at the demonstration's step 59
+    progress.reset()
+    slow = [progress.update(torch.tensor(demo[t // 2])[None].float(), t)[0] for t in range(0, 100, 5)]
+    assert slow[-1] == pytest.approx(95 - 47, abs=3.0)  # half the expert's speed: lag t / 2
+
+
+def test_progress_follows_the_closest_demonstrations_and_a_strided_reference():
+    near, far = demonstration(), demonstration() + 5.0
+    progress = Progress([far, near[::2]], stride=2, k=1)  # the near one only every 2nd step
+    lags = [progress.update(torch.tensor(near[t])[None].float(), t)[0] for t in range(0, 80, 4)]
+    assert max(abs(x) for x in lags) <= 2.0
+    with pytest.raises(ValueError, match="at least one"):
+        Progress([])
+
+
+def test_reference_states_are_the_demonstrations_in_the_policys_units():
+    stats = {"mean": np.full(S, 1.0), "std": np.full(S, 2.0)}
+    demos = [np.full((10, S), 3.0), np.full((6, S), 1.0), np.zeros((4, S))]
+    ref = reference_states(demos, stats, stride=2, limit=2)
+    assert len(ref) == 2 and np.asarray(ref[0]).shape == (5, S) and np.allclose(ref[0], 1.0) and np.allclose(ref[1], 0.0)
+
+
+def test_the_monitor_records_progress_lag_and_a_combination_carries_its_reference(tmp_path):
+    cfg = config()
+    demo = demonstration(length=60)
+    monitor = FailureMonitor(cfg, progress=Progress([demo]), episode_steps=100)
+    h = cfg.proprio_history
+    for t in range(0, 40):  # stalls at the demonstration's step 10
+        x = torch.tensor(demo[max(0, min(t, 10) - h + 1):min(t, 10) + 1]).float()
+        window = torch.cat([x[:1].expand(h - len(x), -1), x])[None]
+        monitor.update(plan_from(torch.zeros(cfg.horizon, S), torch.zeros(cfg.horizon, S)), window, t)
+    lag = monitor.episode_signals()[:, SIGNALS.index("progress_lag")]
+    assert lag[10] == pytest.approx(0.0, abs=0.011) and lag[-1] == pytest.approx(0.29, abs=0.011)
+    rng = np.random.default_rng(0)
+    combo = fit_combination(synthetic_episodes(20, rng), 0.1)
+    combo.save(tmp_path / "no_ref.json")
+    with pytest.raises(ValueError, match="progress_lag but holds no demonstration reference"):
+        Combination.load(tmp_path / "no_ref.json")
+    combo.reference, combo.reference_stride = [demo.tolist()], 1
+    combo.save(tmp_path / "m.json")
+    loaded = FailureMonitor(cfg, combination=Combination.load(tmp_path / "m.json"))
+    assert loaded.progress is not None and loaded.progress.ref.shape == (1, 60, S)
+
+
+def test_a_combination_fitted_before_progress_lag_scores_its_own_columns(tmp_path):
+    rng = np.random.default_rng(0)
+    old = [{"signals": e["signals"][:, :len(SIGNALS_V1)], "failed": e["failed"]} for e in synthetic_episodes(40, rng)]
+    combo = fit_combination(old, 0.1, signals=SIGNALS_V1)
+    combo.save(tmp_path / "v1.json")
+    monitor = FailureMonitor(config(), combination=Combination.load(tmp_path / "v1.json"))
+    failing = synthetic_episodes(2, rng)[0]["signals"]  # rows of all of today's signals
+    for row in failing:
+        monitor.signals.append(row[None])
+        monitor.step += 1
+        monitor._score(1)
+    expected = combo.score(features(failing[:, :len(SIGNALS_V1)]))[-1]
+    assert monitor.scores[-1][0] == pytest.approx(expected)
+
+
 def synthetic_episodes(n, rng):
     """Failures whose forecast error grows, successes whose does not (other signals noise)."""
     out = []
@@ -147,7 +218,8 @@ def synthetic_rows(rng, seeds):
         if failed:
             sig[100:, 0] += 0.5
         rows.append({"task": "T", "label": "x", "kind": "none", "seed": seed, "success": not failed, "steps": steps,
-                     "failure_step": 160 if failed else None, "plan_steps": plan_steps, "signals": sig.tolist()})
+                     "failure_step": 160 if failed else None, "plan_steps": plan_steps, "signals": sig.tolist(),
+                     "signal_names": list(SIGNALS)})
     return rows
 
 
@@ -165,6 +237,19 @@ def test_evaluate_scores_held_out_seeds_against_the_elapsed_and_random_rules():
     elapsed = next(v for k, v in rules.items() if k.startswith("elapsed"))
     assert elapsed["median_lead_steps"] < 0 or elapsed["median_lead_steps"] < rules["combination"]["median_lead_steps"]
     assert elapsed_threshold(rows, 0.1) <= 250 and rules["random"]["failures"] == 10
+
+
+def test_evaluate_reads_the_signals_each_row_names():
+    rng = np.random.default_rng(2)
+    rows = synthetic_rows(rng, range(20))
+    old = [{**{k: v for k, v in r.items() if k != "signal_names"},
+            "signals": [s[:len(SIGNALS_V1)] for s in r["signals"]]} for r in rows]  # recorded before progress_lag
+    result = evaluate(old, train_seeds=set(range(10)), grid=range(0, 400, 100))
+    assert result["combination"].signals == SIGNALS_V1 and "progress_lag" not in result["auroc_by_step"]
+    with pytest.raises(ValueError, match="different signals"):
+        evaluate(rows[:10] + old[10:], train_seeds=set(range(10)))
+    with pytest.raises(ValueError, match="6 signals per re-plan, its names say 5"):
+        evaluate([{k: v for k, v in r.items() if k != "signal_names"} for r in rows], train_seeds=set(range(10)))
 
 
 def test_evaluate_scores_up_to_the_longest_episode_by_default():

@@ -32,7 +32,8 @@ from ..tasks.closed_loop import make_env, run_episode
 from ..tasks.constants import EPISODE_STEPS
 from ..tasks.recording import Recording
 from .analysis import load_viper
-from .failure_monitor import SIGNALS, Combination, attach, features, fit_combination
+from .failure_monitor import REFERENCE_STRIDE, SIGNALS, SIGNALS_V1, Combination, attach, features, fit_combination
+from .reference import Demonstrations
 from .suite import perturbation
 
 
@@ -107,9 +108,12 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
     if results.is_file():
         done = {(r["task"], r["label"], r["kind"], r["seed"]) for r in map(json.loads, results.read_text().splitlines())}
     policy, pre, post = load_viper(checkpoint)
-    attach(policy, pre, None, episode_steps=max_steps)
+    monitor = attach(policy, pre, None, demonstrations=Demonstrations.load(dataset).states, episode_steps=max_steps)
     env = make_env(task, policy.config.input_features, Recording.read(dataset))
     results.parent.mkdir(parents=True, exist_ok=True)
+    reference = reference_file(results, task)  # what a combination fitted on these rows carries for progress_lag
+    if not reference.is_file():
+        reference.write_text(json.dumps({"stride": REFERENCE_STRIDE, "states": monitor.progress.ref_rows}))
     try:
         for kind in kinds:
             for seed in seeds:
@@ -117,11 +121,10 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
                     continue
                 perturb, override = _hooks(kind, perturb_step)
                 ep = run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=override)
-                monitor = policy.monitor
                 row = {"task": task, "label": label, "kind": kind, "seed": seed, "success": ep.success,
                        "steps": ep.steps, "max_steps": max_steps, "failure_step": failure_step(ep.rewards, ep.success),
                        "max_reward": ep.max_reward, "perturb_step": None if kind == "none" else perturb_step,
-                       "plan_steps": list(monitor.plan_steps),
+                       "plan_steps": list(monitor.plan_steps), "signal_names": list(SIGNALS),
                        "signals": np.round(monitor.episode_signals(), 6).tolist(), "checkpoint": str(checkpoint),
                        "note": note}
                 with open(results, "a") as f:
@@ -131,6 +134,24 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
     finally:
         env.close()
     return results
+
+
+def reference_file(results: Path, task: str) -> Path:
+    """The `Progress` reference the episodes of `task` in `results` were recorded with."""
+    return Path(results).parent / f"reference_{task}.json"
+
+
+def signal_names(rows: list[dict]) -> tuple[str, ...]:
+    """The signals the rows hold (rows recorded before `progress_lag` name none); one set for all."""
+    names = {tuple(r.get("signal_names", SIGNALS_V1)) for r in rows}
+    if len(names) != 1:
+        raise ValueError(f"episodes recorded with different signals {sorted(names)}: record them again into one file.")
+    names = names.pop()
+    bad = next((r for r in rows if r["signals"] and len(r["signals"][0]) != len(names)), None)
+    if bad is not None:
+        raise ValueError(f"episode {bad['task']} {bad['label']} {bad['kind']} seed {bad['seed']}: "
+                         f"{len(bad['signals'][0])} signals per re-plan, its names say {len(names)} ({names}).")
+    return names
 
 
 def _label_certain_failures(policy, pre, post, env, task, label, perturb_step, results, seeds, log) -> None:
@@ -207,13 +228,15 @@ def evaluate(rows: list[dict], train_seeds: set[int], target: float = 0.1, grid:
     grid = range(0, max(r["steps"] for r in rows), 25) if grid is None else grid
     train = [r for r in rows if r["seed"] in train_seeds]
     test = [r for r in rows if r["seed"] not in train_seeds]
-    combo = fit_combination([{"signals": np.asarray(r["signals"]), "failed": not r["success"]} for r in train], target)
-    curves = {"combination": {}} | {name: {} for name in SIGNALS if name != "elapsed"}
+    names = signal_names(rows)
+    combo = fit_combination([{"signals": np.asarray(r["signals"]), "failed": not r["success"]} for r in train], target,
+                            signals=names)
+    curves = {"combination": {}} | {name: {} for name in names if name != "elapsed"}
     for t in grid:
         running = [r for r in test if r["steps"] > t]
         failed = np.array([not r["success"] for r in running])
         curves["combination"][t] = auroc([_score_until(r, combo, t) for r in running], failed)
-        for i, name in enumerate(SIGNALS):
+        for i, name in enumerate(names):
             if name != "elapsed":
                 curves[name][t] = auroc([_score_until(r, None, t, i) for r in running], failed)
     t_elapsed = elapsed_threshold(train, target)
@@ -263,7 +286,13 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
         except ValueError as err:
             lines += [f"## {task}", "", f"Not scored: {err}", ""]
             continue
-        result["combination"].save(dest / f"failure_monitor_{task}.json")
+        combo, reference = result["combination"], reference_file(results, task)
+        if "progress_lag" in combo.signals:  # the monitor that loads it follows the same demonstrations
+            if not reference.is_file():
+                raise FileNotFoundError(f"{reference}: the progress_lag reference of {task}'s episodes is missing.")
+            ref = json.loads(reference.read_text())
+            combo.reference, combo.reference_stride = ref["states"], ref["stride"]
+        combo.save(dest / f"failure_monitor_{task}.json")
         written.append(dest / f"failure_monitor_{task}.json")
         lines += [f"## {task}", "", f"{result['train_episodes']} training episodes, {result['test_episodes']} held out "
                   f"({sum(not r['success'] for r in task_rows if r['seed'] not in train)} failures); checkpoints: "

@@ -16,10 +16,15 @@ Signals, each per environment of the batch, in the model's normalised space (`SI
   plan as reference; `StabilityMonitor`'s quantity);
 - `action_excess`: how far this plan's first actions lie outside the demonstrations' action range
   (normalised units beyond [low, high], summed over dimensions);
-- `elapsed`: the control step / `episode_steps` (what "still running at step T" measures).
+- `elapsed`: the control step / `episode_steps` (what "still running at step T" measures);
+- `progress_lag`: how far the episode has fallen behind the demonstrations, / `episode_steps`:
+  the control step minus the demonstration step its proprio state has reached (`Progress`: each
+  demonstration followed forward from its start, the lag of the demonstrations it follows most
+  closely). A stall raises it by one step per step; a policy that is slower than the expert all
+  along raises it from the start. 0 without a reference.
 
-The combination is a logistic regression over the signals' running means and maxima (causal:
-each uses only re-plans up to now), fitted on episodes of training seeds (`fit_combination`);
+The combination is a logistic regression over the running means and maxima of the signals it
+names (causal: each uses only re-plans up to now), fitted on episodes of training seeds (`fit_combination`);
 its threshold is set so that a given fraction of the training seeds' successful episodes raise
 an alarm. The monitor raises `alarm` from the first re-plan whose score exceeds it, and logs one
 line per environment when it does.
@@ -36,7 +41,9 @@ import torch
 from ..configuration_viper import ViperConfig
 from .lyapunov import stage_cost_sequence, value_function
 
-SIGNALS = ("state_error", "plan_disagreement", "v_n", "action_excess", "elapsed")
+SIGNALS = ("state_error", "plan_disagreement", "v_n", "action_excess", "elapsed", "progress_lag")
+# The signals of the episodes and combinations recorded before `progress_lag` existed.
+SIGNALS_V1 = SIGNALS[:5]
 
 
 def features(history: np.ndarray) -> np.ndarray:
@@ -59,26 +66,38 @@ class Combination:
     false_alarm_target: float
     signals: tuple[str, ...] = SIGNALS
     fitted_on: dict = field(default_factory=dict)
+    # The demonstrations' normalised proprio states that `progress_lag` follows (each (T_i / stride, S)),
+    # so that a saved combination carries what its monitor needs; None when it does not use the signal.
+    reference: list | None = None
+    reference_stride: int = 1
 
     def score(self, feats: np.ndarray) -> np.ndarray:
+        """Scores of `features` of this combination's signals (columns in `self.signals` order)."""
         z = (np.asarray(feats) - np.asarray(self.center)) / np.asarray(self.scale)
         return 1.0 / (1.0 + np.exp(-z @ np.asarray(self.weights)))
 
+    def columns(self, names: tuple[str, ...] = SIGNALS) -> list[int]:
+        """Where this combination's signals sit in a row of `names`."""
+        return [names.index(s) for s in self.signals]
+
     def save(self, path: Path) -> None:
-        Path(path).write_text(json.dumps(asdict(self), indent=1))
+        Path(path).write_text(json.dumps(asdict(self)))
 
     @classmethod
     def load(cls, path: Path) -> "Combination":
         data = json.loads(Path(path).read_text())
         data["signals"] = tuple(data["signals"])
-        if data["signals"] != SIGNALS:
-            raise ValueError(f"{path}: fitted on signals {data['signals']}, this monitor computes {SIGNALS}.")
+        unknown = [s for s in data["signals"] if s not in SIGNALS]
+        if unknown:
+            raise ValueError(f"{path}: fitted on signals {unknown} that this monitor does not compute ({SIGNALS}).")
+        if "progress_lag" in data["signals"] and not data.get("reference"):
+            raise ValueError(f"{path}: uses progress_lag but holds no demonstration reference.")
         return cls(**data)
 
 
 def fit_combination(episodes: list[dict], false_alarm_target: float = 0.1, l2: float = 1e-2,
-                    steps: int = 500) -> Combination:
-    """Fit the combination on training episodes: each a dict with "signals" (R, S) and "failed".
+                    steps: int = 500, signals: tuple[str, ...] = SIGNALS) -> Combination:
+    """Fit the combination on training episodes: each a dict with "signals" (R, len(signals)) and "failed".
 
     Every re-plan of an episode is one example labelled with the episode's outcome, weighted so
     that each episode counts once; the threshold is the (1 - false_alarm_target) quantile of the
@@ -107,11 +126,81 @@ def fit_combination(episodes: list[dict], false_alarm_target: float = 0.1, l2: f
         return loss
 
     opt.step(closure)
-    combo = Combination(theta.detach().tolist(), center.tolist(), scale.tolist(), 0.0, false_alarm_target,
+    combo = Combination(theta.detach().tolist(), center.tolist(), scale.tolist(), 0.0, false_alarm_target, tuple(signals),
                         fitted_on={"episodes": len(episodes), "failed": int(sum(e["failed"] for e in episodes))})
     peaks = [combo.score(f).max() for f, e in zip(feats, episodes, strict=True) if not e["failed"]]
     combo.threshold = float(np.quantile(peaks, 1.0 - false_alarm_target))
     return combo
+
+
+class Progress:
+    """How far each environment's episode has got along the demonstrations, followed online.
+
+    Every demonstration i keeps a phase p_i per environment, the demonstration step its proprio
+    state has reached: at each update it moves forward (never back) to the nearest of the
+    demonstration's states p_i .. p_i + 2 d + 2 (d the control steps since the last update, so an
+    episode may run up to twice the expert's speed). The lag is the control step minus the phase,
+    averaged over the `k` demonstrations the episode has followed most closely so far (smallest
+    mean distance at their phases).
+
+    Args:
+        reference: the demonstrations' normalised proprio states, each (T_i, S), every `stride`-th step.
+        stride: the demonstration steps between two rows of `reference`.
+        k: how many of the closest demonstrations the lag averages.
+    """
+
+    def __init__(self, reference: list, stride: int = 1, k: int = 5):
+        if not len(reference):
+            raise ValueError("Progress needs at least one demonstration.")
+        lengths = [len(r) for r in reference]
+        if min(lengths) < 1 or stride < 1 or k < 1:
+            raise ValueError(f"bad reference: lengths {min(lengths)}.., stride {stride}, k {k}.")
+        self.ref_rows = [np.asarray(r, dtype=float).tolist() for r in reference]
+        tmax = max(lengths)
+        # the last state held past a demonstration's end, as the dataset pads
+        self.ref = torch.stack([torch.as_tensor(np.asarray(r, dtype=np.float32))[
+            torch.clamp(torch.arange(tmax), max=n - 1)] for r, n in zip(reference, lengths, strict=True)])  # (D, T, S)
+        self.last = torch.tensor(lengths) - 1  # (D,)
+        self.stride, self.k = stride, min(k, len(reference))
+        self.reset()
+
+    def reset(self) -> None:
+        self.phase = None  # (B, D) rows of `ref`
+        self.distance = None  # (B, D) summed distance at the phases
+        self.updates, self.step = 0, 0
+
+    def update(self, state: torch.Tensor, step: int) -> np.ndarray:
+        """The current (B, S) normalised proprio state at control step `step` -> (B,) lag in steps."""
+        state = state.detach().float().cpu()
+        b, d = state.shape[0], self.ref.shape[0]
+        if self.phase is None:
+            self.phase, self.distance = torch.zeros(b, d, dtype=torch.long), torch.zeros(b, d)
+            window = 1
+        else:
+            window = (2 * (step - self.step) + 2) // self.stride + 1
+        idx = torch.minimum(self.phase[..., None] + torch.arange(window), self.last[None, :, None])  # (B, D, W)
+        rows = self.ref[torch.arange(d)[None, :, None], idx]  # (B, D, W, S)
+        dist = (rows - state[:, None, None]).norm(dim=-1)  # (B, D, W)
+        best = dist.argmin(-1, keepdim=True)
+        self.phase = idx.gather(-1, best)[..., 0]
+        self.distance += dist.gather(-1, best)[..., 0]
+        self.updates, self.step = self.updates + 1, step
+        closest = self.distance.topk(self.k, dim=1, largest=False).indices  # (B, k)
+        lag = step - self.stride * self.phase.gather(1, closest).float()
+        return lag.mean(1).numpy()
+
+
+REFERENCE_STRIDE, REFERENCE_DEMOS = 2, 20  # what `progress_lag` follows: every 2nd step of 20 demonstrations
+
+
+def reference_states(states: list, stats: dict, stride: int = REFERENCE_STRIDE,
+                     limit: int = REFERENCE_DEMOS) -> list:
+    """Raw proprio states of demonstrations (each (T_i, S)) -> the `Progress` reference: every
+    `stride`-th step of the first `limit`, in the policy's mean/std units (`stats`: its
+    `OBS_STATE` statistics), as lists (what a saved combination holds)."""
+    mean, std = (np.asarray(stats[k], dtype=float) for k in ("mean", "std"))
+    std = np.where(std > 0, std, 1.0)
+    return [np.round((np.asarray(s, dtype=float)[::stride] - mean) / std, 4).tolist() for s in states[:limit]]
 
 
 class FailureMonitor:
@@ -123,16 +212,22 @@ class FailureMonitor:
             the dataset statistics (`action_range`); None leaves `action_excess` at 0.
         combination: the fitted combination (None: signals only, no alarm).
         k: how many past plans the state forecast error reads.
-        episode_steps: the step limit `elapsed` divides by.
+        episode_steps: the step limit `elapsed` and `progress_lag` divide by.
+        progress: what `progress_lag` follows (default: the combination's reference, if it has one;
+            None leaves the signal at 0).
     """
 
     def __init__(self, config: ViperConfig, action_low=None, action_high=None, combination: Combination | None = None,
-                 k: int = 5, episode_steps: int = 400):
+                 k: int = 5, episode_steps: int = 400, progress: Progress | None = None):
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}.")
         self.config, self.combination, self.k, self.episode_steps = config, combination, k, episode_steps
         self.low = None if action_low is None else torch.as_tensor(action_low, dtype=torch.float32)
         self.high = None if action_high is None else torch.as_tensor(action_high, dtype=torch.float32)
+        if progress is None and combination is not None and combination.reference:
+            progress = Progress(combination.reference, combination.reference_stride)
+        self.progress = progress
+        self.columns = combination.columns() if combination is not None else None
         self.reset()
 
     def reset(self) -> None:
@@ -142,6 +237,8 @@ class FailureMonitor:
         self.scores: list[np.ndarray] = []
         self._plans: list[tuple[int, dict[str, torch.Tensor]]] = []
         self.alarm_step: np.ndarray | None = None
+        if getattr(self, "progress", None) is not None:
+            self.progress.reset()
 
     @property
     def alarm(self) -> np.ndarray | bool:
@@ -163,6 +260,8 @@ class FailureMonitor:
         if self._plans:
             row[:, SIGNALS.index("plan_disagreement")], row[:, SIGNALS.index("v_n")] = self._against_previous(plan)
         row[:, SIGNALS.index("action_excess")] = self._action_excess(plan["action"])
+        if self.progress is not None and state_history is not None:
+            row[:, SIGNALS.index("progress_lag")] = self.progress.update(state_history[:, -1], step) / self.episode_steps
         self._plans = [*self._plans[-(self.k - 1):], (self.step, plan)] if self.k > 1 else [(self.step, plan)]
         self.signals.append(row)
         self.plan_steps.append(int(step))
@@ -202,7 +301,7 @@ class FailureMonitor:
         return excess.sum(-1).mean(-1).cpu().numpy()
 
     def _score(self, b: int) -> None:
-        history = np.stack(self.signals, 1)  # (B, R, S)
+        history = np.stack(self.signals, 1)[..., self.columns]  # (B, R, the combination's signals)
         score = np.array([self.combination.score(features(h))[-1] for h in history])
         self.scores.append(score)
         if self.alarm_step is None:
@@ -226,16 +325,25 @@ def action_range(stats: dict, key: str = "action") -> tuple[np.ndarray, np.ndarr
     return (s["min"] - s["mean"]) / std, (s["max"] - s["mean"]) / std
 
 
-def attach(policy, preprocessor, combination: Path | Combination | None, **kwargs) -> FailureMonitor:
+def attach(policy, preprocessor, combination: Path | Combination | None, demonstrations: list | None = None,
+           **kwargs) -> FailureMonitor:
     """A `FailureMonitor` on `policy` (its `monitor`), with the demonstrations' action range from the
-    preprocessor's normalisation statistics and the fitted combination (a path or a Combination)."""
+    preprocessor's normalisation statistics and the fitted combination (a path or a Combination).
+    `demonstrations` (raw proprio states, each (T_i, S); e.g. `reference.Demonstrations.states`)
+    give `progress_lag` its reference when the combination does not carry one."""
+    from lerobot.configs.types import NormalizationMode
     from lerobot.processor import NormalizerProcessorStep
-    from lerobot.utils.constants import ACTION
+    from lerobot.utils.constants import ACTION, OBS_STATE
 
     if isinstance(combination, str | Path):
         combination = Combination.load(combination)
     steps = [s for s in getattr(preprocessor, "steps", []) if isinstance(s, NormalizerProcessorStep)]
-    stats = steps[0].stats.get(ACTION, {}) if steps else {}
-    low, high = action_range({ACTION: stats}, ACTION) if {"min", "max", "mean", "std"} <= set(stats) else (None, None)
+    stats = steps[0].stats if steps else {}
+    act = stats.get(ACTION, {})
+    low, high = action_range({ACTION: act}, ACTION) if {"min", "max", "mean", "std"} <= set(act) else (None, None)
+    if demonstrations is not None and "progress" not in kwargs:
+        if policy.config.normalization_mapping.get("STATE") != NormalizationMode.MEAN_STD or OBS_STATE not in stats:
+            raise ValueError("progress_lag needs the policy's observation.state normalised by mean/std statistics.")
+        kwargs["progress"] = Progress(reference_states(demonstrations, stats[OBS_STATE]), REFERENCE_STRIDE)
     policy.monitor = FailureMonitor(policy.config, low, high, combination, **kwargs)
     return policy.monitor

@@ -261,6 +261,14 @@ def evaluate(args) -> None:
         print(row, flush=True)
 
 
+def recorded_command(args, policy: str) -> str:
+    """The command line `train` ran for `policy`'s run (written beside it; a resumed run's is its
+    `--resume` line), else the one it would run now."""
+    recorded = args.out / "train" / f"{run_name(args, policy)}_command.txt"
+    cmd = recorded.read_text().strip() if recorded.is_file() else " ".join(train_command(args, policy))
+    return cmd.replace(f"{ROOT}/", "")
+
+
 def report(args) -> None:
     import matplotlib
 
@@ -279,7 +287,7 @@ def report(args) -> None:
                          key=lambda r: r["train_min"])
             latest = run == max(r for s_, r in runs if s_ == seed)
             args.seed = seed
-            entry = summary["policies"].setdefault(policy, {"command": " ".join(train_command(args, policy)).replace(f"{ROOT}/", "")})
+            entry = summary["policies"].setdefault(policy, {"command": recorded_command(args, policy)})
             key = "points" if seed == SEED else f"points_seed{seed}"
             entry[key if latest else f"{key}_run{run}"] = pts
             x = [r["train_min"] for r in pts]

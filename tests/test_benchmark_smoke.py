@@ -94,3 +94,18 @@ def test_camera_curve_names_a_run_folder_per_seed(tmp_path):
     Args.seed = 1001
     assert cc.run_name(Args, "act") == "act_seed1001"
     assert any(c.endswith("train/act_seed1001") for c in cc.train_command(Args, "act"))
+
+
+def test_camera_curve_reports_the_command_a_run_ran_and_searches_acts_rate_whole(tmp_path):
+    cc = load("camera_curve")
+
+    class Args:
+        out, save_minutes, budget_minutes, s_per_step, seed = tmp_path, 5, 30, 1.0, cc.SEED
+
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train" / "act_command.txt").write_text(f"{cc.ROOT}/.venv/bin/lerobot-train --steps=1234\n")
+    assert cc.recorded_command(Args, "act") == ".venv/bin/lerobot-train --steps=1234"
+    assert "--steps=1800" in cc.recorded_command(Args, "act_cos")  # not run: the command it would run
+    flags = cc.POLICIES["act_lr3e-4_cos_bf16"]["flags"]
+    assert {"--policy.optimizer_lr_backbone=3e-4", "--optimizer.lr=3e-4", "--policy.use_amp=true"} <= set(flags)
+    assert not any(f.endswith("=1e-4") and "lr" in f for f in flags)

@@ -147,14 +147,15 @@ def test_server_serves_an_onnx_export_with_the_same_chunks(checkpoint, tmp_path)
 
 
 def test_server_failure_monitor_is_off_by_default_and_raises_its_flag(checkpoint, tmp_path, caplog):
-    from lerobot_policy_viper.stability.failure_monitor import SIGNALS, Combination, FailureMonitor
+    from lerobot_policy_viper.stability.failure_monitor import SIGNALS_V1, Combination, FailureMonitor
 
     observations = mock_observations(3)
     plain = serve_checkpoint(checkpoint, robot())
     server_chunk(plain, observations[0], 0)
     assert plain.policy.monitor is None and plain.failure_alarm is False
-    n = 2 * len(SIGNALS) + 1  # a combination whose score is 0.5 everywhere: above a 0.4 threshold
-    Combination([0.0] * n, [0.0] * n, [1.0] * n, threshold=0.4, false_alarm_target=0.1).save(tmp_path / "m.json")
+    n = 2 * len(SIGNALS_V1) + 1  # a combination whose score is 0.5 everywhere: above a 0.4 threshold
+    Combination([0.0] * n, [0.0] * n, [1.0] * n, threshold=0.4, false_alarm_target=0.1,
+                signals=SIGNALS_V1).save(tmp_path / "m.json")
     watched = serve_checkpoint(checkpoint, robot(), failure_monitor=str(tmp_path / "m.json"))
     assert isinstance(watched.policy.monitor, FailureMonitor) and watched.failure_alarm is False
     with caplog.at_level(logging.WARNING):

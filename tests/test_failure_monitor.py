@@ -174,6 +174,7 @@ def test_the_combination_separates_what_it_was_fitted_on_and_alarms_once(tmp_pat
     held_out = synthetic_episodes(40, rng)
     peaks = [(combo.score(features(e["signals"])).max() > combo.threshold, e["failed"]) for e in held_out]
     assert sum(a for a, f in peaks if f) >= 18 and sum(a for a, f in peaks if not f) <= 6
+    combo.reference = [demonstration(length=30).tolist()]  # what progress_lag follows
     combo.save(tmp_path / "m.json")
     assert Combination.load(tmp_path / "m.json") == combo
     cfg = config()

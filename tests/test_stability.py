@@ -462,6 +462,8 @@ def test_monitor_cli_records_episodes_and_reports(trained, tmp_path):
 def test_failure_cli_records_signals_and_failure_steps_and_reports(trained, tmp_path):
     """A 3-step model never succeeds: the episodes are recorded with their signals and failure
     steps, and the report says why the task was not scored instead of inventing a monitor."""
+    from lerobot_policy_viper.stability.failure_monitor import SIGNALS
+
     ckpt, data = trained
     results, dest = tmp_path / "episodes.jsonl", tmp_path / "failure"
     run([BIN / "viper-stability", "failure", "--checkpoint", f"TransferCube-v0:tiny={ckpt}",
@@ -471,8 +473,11 @@ def test_failure_cli_records_signals_and_failure_steps_and_reports(trained, tmp_
     assert [(r["label"], r["kind"], r["seed"]) for r in rows] == [
         ("tiny", k, s) for k in ("none", "push") for s in (100000, 100001)]
     for r in rows:
-        assert len(r["signals"]) == len(r["plan_steps"]) == 30 and len(r["signals"][0]) == 5
+        assert len(r["signals"]) == len(r["plan_steps"]) == 30 and r["signal_names"] == list(SIGNALS)
+        assert len(r["signals"][0]) == len(SIGNALS) and all(np.isfinite(s).all() for s in r["signals"])
         assert not r["success"] and 0 <= r["failure_step"] <= 30
+    reference = json.loads((tmp_path / "reference_TransferCube-v0.json").read_text())  # what progress_lag followed
+    assert reference["stride"] == 2 and 1 <= len(reference["states"]) <= 20
     # Restart labels on the scored (second) half of the seeds only: a 3-step model cannot succeed
     # from any restart, so failure is certain at its failure step, and the replays reproduce it.
     for r in rows:

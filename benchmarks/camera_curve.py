@@ -48,6 +48,10 @@ MARKS_MIN = (10, 20, 30, 45, 60)
 # CPU-sized configs, stated in the results. Viper: the camera preset; ACT: width 256, 4 encoder
 # layers, ResNet-18 from scratch (no download), its default chunk of 100 executed whole.
 PIXELS_PRESET = f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}"
+# The camera preset before 2026-12-21 (lr 1e-4, constant after 100 warm-up steps), which the runs
+# before then trained: spelled out (its schedule `CONSTANT_V1`) so that their names mean the same today.
+CONSTANT_V1 = ("--policy.scheduler=constant_with_warmup", "--policy.scheduler_warmup_steps=100")
+PIXELS_PRESET_V1 = (PIXELS_PRESET, "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4", *CONSTANT_V1)
 LR_3E4 = ("--policy.optimizer_lr=3e-4", "--policy.optimizer_lr_backbone=3e-4")
 ACT_FLAGS = ("--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", *sizes.flags(sizes.ACT),
              "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4", "--batch_size=32",
@@ -64,24 +68,26 @@ ACT_COSINE = act_cosine()
 BF16 = "--policy.use_amp=true"  # bf16 autocast in training
 POLICIES = {
     "viper": {
-        "flags": [PIXELS_PRESET],
+        "flags": [*PIXELS_PRESET_V1],
         "s_per_step": 2.4,
     },
     # The ablation of `image_token_pool=2` (layer4 map 3x4 -> 2x2 tokens per frame at 96x128),
     # one factor against the preset's run 2 (NCHW backbone then, so NCHW here too); compare at equal steps.
     "viper_pool2": {
-        "flags": [PIXELS_PRESET, "--policy.image_token_pool=2",
+        "flags": [*PIXELS_PRESET_V1, "--policy.image_token_pool=2",
                   "--policy.backbone_channels_last=false"],
         "s_per_step": 2.4,
     },
-    # One change against the preset: lr 3e-4 (backbone too), the state track's best rate; the
-    # single-change half of the `viper_g4_lr3e-4` ablation.
+    # One change against the preset of then (`PIXELS_PRESET_V1`): lr 3e-4 (backbone too), the state
+    # track's best rate; the single-change half of the `viper_g4_lr3e-4` ablation.
     "viper_lr3e-4": {
-        "flags": [PIXELS_PRESET, *LR_3E4],
+        "flags": [PIXELS_PRESET, *LR_3E4, *CONSTANT_V1],
         "s_per_step": 3.0,
     },
     # lr 3e-4 (backbone too) annealed to zero by a cosine over the run's `--steps` (the budget's
     # step count), 25 warm-up steps: the constant 3e-4 learns sooner than 1e-4 and then stalls.
+    # Today's preset (configs/viper_cpu_pixels.json) is this recipe, its steps those of the
+    # `viper_lr3e-4_cos_bf16` run of 2026-12-21.
     "viper_lr3e-4_cos": {
         "flags": [PIXELS_PRESET, *LR_3E4, *VIPER_COSINE],
         "s_per_step": 3.1,
@@ -95,7 +101,7 @@ POLICIES = {
     # `windows_per_sample=4` at 4 samples per batch: the preset's 16 training windows per step from
     # 4 anchors, each distinct frame encoded once; lr 3e-4 (backbone too).
     "viper_g4_lr3e-4": {
-        "flags": [PIXELS_PRESET, "--policy.windows_per_sample=4", "--batch_size=4", *LR_3E4],
+        "flags": [PIXELS_PRESET, "--policy.windows_per_sample=4", "--batch_size=4", *LR_3E4, *CONSTANT_V1],
         "s_per_step": 3.0,
     },
     # ACT at the CPU size (`bench.sizes`: chunk 50 executed whole; the runs before 2026-12-17

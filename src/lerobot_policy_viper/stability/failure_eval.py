@@ -113,7 +113,7 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
     results.parent.mkdir(parents=True, exist_ok=True)
     reference = reference_file(results, task)  # what a combination fitted on these rows carries for progress_lag
     if not reference.is_file():
-        reference.write_text(json.dumps({"stride": REFERENCE_STRIDE, "states": monitor.progress.ref_rows}))
+        reference.write_text(json.dumps({"stride": REFERENCE_STRIDE, "states": monitor.progress.rows()}))
     try:
         for kind in kinds:
             for seed in seeds:

@@ -155,7 +155,6 @@ class Progress:
         lengths = [len(r) for r in reference]
         if min(lengths) < 1 or stride < 1 or k < 1:
             raise ValueError(f"bad reference: lengths {min(lengths)}.., stride {stride}, k {k}.")
-        self.ref_rows = [np.asarray(r, dtype=float).tolist() for r in reference]
         tmax = max(lengths)
         # the last state held past a demonstration's end, as the dataset pads
         self.ref = torch.stack([torch.as_tensor(np.asarray(r, dtype=np.float32))[
@@ -167,7 +166,11 @@ class Progress:
     def reset(self) -> None:
         self.phase = None  # (B, D) rows of `ref`
         self.distance = None  # (B, D) summed distance at the phases
-        self.updates, self.step = 0, 0
+        self.step = 0
+
+    def rows(self) -> list:
+        """The reference as given (each demonstration's own rows, as lists): what a combination saves."""
+        return [self.ref[i, :n + 1].tolist() for i, n in enumerate(self.last.tolist())]
 
     def update(self, state: torch.Tensor, step: int) -> np.ndarray:
         """The current (B, S) normalised proprio state at control step `step` -> (B,) lag in steps."""
@@ -184,7 +187,7 @@ class Progress:
         best = dist.argmin(-1, keepdim=True)
         self.phase = idx.gather(-1, best)[..., 0]
         self.distance += dist.gather(-1, best)[..., 0]
-        self.updates, self.step = self.updates + 1, step
+        self.step = step
         closest = self.distance.topk(self.k, dim=1, largest=False).indices  # (B, k)
         lag = step - self.stride * self.phase.gather(1, closest).float()
         return lag.mean(1).numpy()
@@ -237,7 +240,7 @@ class FailureMonitor:
         self.scores: list[np.ndarray] = []
         self._plans: list[tuple[int, dict[str, torch.Tensor]]] = []
         self.alarm_step: np.ndarray | None = None
-        if getattr(self, "progress", None) is not None:
+        if self.progress is not None:
             self.progress.reset()
 
     @property

@@ -53,9 +53,13 @@ PIXELS_PRESET = f"--config_path={ROOT / 'configs' / 'viper_cpu_pixels.json'}"
 CONSTANT_V1 = ("--policy.scheduler=constant_with_warmup", "--policy.scheduler_warmup_steps=100")
 PIXELS_PRESET_V1 = (PIXELS_PRESET, "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4", *CONSTANT_V1)
 LR_3E4 = ("--policy.optimizer_lr=3e-4", "--policy.optimizer_lr_backbone=3e-4")
-ACT_FLAGS = ("--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", *sizes.flags(sizes.ACT),
-             "--policy.optimizer_lr=1e-4", "--policy.optimizer_lr_backbone=1e-4", "--batch_size=32",
-             "--num_workers=2", "--seed=1000", "--log_freq=50", "--wandb.enable=false")
+def act_flags(lr: str = "1e-4") -> tuple[str, ...]:
+    return ("--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", *sizes.flags(sizes.ACT),
+            f"--policy.optimizer_lr={lr}", f"--policy.optimizer_lr_backbone={lr}", "--batch_size=32",
+            "--num_workers=2", "--seed=1000", "--log_freq=50", "--wandb.enable=false")
+
+
+ACT_FLAGS = act_flags()
 VIPER_COSINE = ("--policy.scheduler=cosine_annealing_with_warmup", "--policy.scheduler_warmup_steps=25")
 # ACT's own AdamW settings with the same schedule (its training preset has no scheduler field).
 def act_cosine(lr: str = "1e-4") -> tuple[str, ...]:
@@ -124,8 +128,7 @@ POLICIES = {
     # The camera track's learning-rate search for ACT: `act_cos_bf16` at 3e-4, backbone included
     # (ACT's backbone parameter group takes `optimizer_lr_backbone` even without the policy preset).
     "act_lr3e-4_cos_bf16": {
-        "flags": [*(f.replace("lr=1e-4", "lr=3e-4").replace("lr_backbone=1e-4", "lr_backbone=3e-4") for f in ACT_FLAGS),
-                  *act_cosine("3e-4"), BF16],
+        "flags": [*act_flags("3e-4"), *act_cosine("3e-4"), BF16],
         "s_per_step": 1.1,
     },
 }

@@ -18,8 +18,10 @@ start (`train/<run>_probe.json`); every evaluated row carries them.
 Checkpoints: `lerobot-train` saves every `--save-minutes` of training, expressed in steps through
 `--s-per-step` (measured on this machine beforehand and stated in the results); the wall-clock
 time at which each checkpoint appears is recorded too (`checkpoint_times.json`), and the curve
-uses it. Learning rates are constant after warm-up, so a checkpoint at 20 minutes is what 20
-minutes of training gives. Every stage resumes: an interrupted `train` continues with
+uses it; training stops after the last checkpoint that lands inside the budget. Under a constant
+learning rate (the runs before 2026-12-21) a checkpoint at 20 minutes is what 20 minutes of training
+gives; the cosine runs (`*_cos*`) decay over `--budget-minutes`, so their earlier checkpoints are
+points of one budget's run, not runs of shorter budgets. Every stage resumes: an interrupted `train` continues with
 `lerobot-train --resume=true` (so does a finished run given a longer `--budget-minutes`), `eval` skips checkpoints already in the results file (JSONL, one
 line per evaluated checkpoint, appended as each finishes).
 """
@@ -214,7 +216,13 @@ def train(args) -> None:
 
 
 def _budget_spent(args, times: dict, total: int) -> bool:
-    return bool(times) and (max(map(int, times)) >= total or max(times.values()) >= args.budget_minutes * 60)
+    """The run's last checkpoint inside the budget is written: the step count is reached, the
+    budget is spent, or the next checkpoint (at the mean pace so far) would land past it."""
+    if not times:
+        return False
+    last = max(times.values())
+    pace = last / len(times)  # seconds per checkpoint interval so far
+    return max(map(int, times)) >= total or last + pace > args.budget_minutes * 60
 
 
 def _note_checkpoints(run: Path, times: dict, offset: float, start: float, times_file: Path) -> None:

@@ -109,3 +109,17 @@ def test_camera_curve_reports_the_command_a_run_ran_and_searches_acts_rate_whole
     flags = cc.POLICIES["act_lr3e-4_cos_bf16"]["flags"]
     assert {"--policy.optimizer_lr_backbone=3e-4", "--optimizer.lr=3e-4", "--policy.use_amp=true"} <= set(flags)
     assert not any(f.endswith("=1e-4") and "lr" in f for f in flags)
+
+
+def test_camera_curve_stops_after_the_last_checkpoint_inside_the_budget():
+    cc = load("camera_curve")
+
+    class Args:
+        budget_minutes = 30
+
+    assert not cc._budget_spent(Args, {}, 2022)
+    assert not cc._budget_spent(Args, {"337": 360.0, "674": 700.0, "1011": 1010.0, "1348": 1315.0}, 2022)
+    assert cc._budget_spent(Args, {"337": 360.0, "674": 700.0, "1011": 1010.0, "1348": 1315.0, "1685": 1640.0}, 2022)
+    assert cc._budget_spent(Args, {"162": 260.0, "972": 1505.0}, 972)  # the step count reached
+    Args.budget_minutes = 45  # a longer budget resumes the same run
+    assert not cc._budget_spent(Args, {"337": 360.0, "674": 700.0, "1011": 1010.0, "1348": 1315.0, "1685": 1640.0}, 3033)

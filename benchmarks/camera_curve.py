@@ -18,9 +18,9 @@ start (`train/<run>_probe.json`); every evaluated row carries them.
 Checkpoints: `lerobot-train` saves every `--save-minutes` of training, expressed in steps through
 `--s-per-step` (measured on this machine beforehand and stated in the results); the wall-clock
 time at which each checkpoint appears is recorded too (`checkpoint_times.json`), and the curve
-uses it; training stops after the last checkpoint that lands inside the budget. Under a constant
-learning rate (the runs before 2026-12-21) a checkpoint at 20 minutes is what 20 minutes of training
-gives; the cosine runs (`*_cos*`) decay over `--budget-minutes`, so their earlier checkpoints are
+uses it; training stops after the last checkpoint that the budget's mark can use (at most a
+minute past it, as `eval` takes them). Under a constant learning rate (the runs before 2026-12-21)
+a checkpoint at 20 minutes is what 20 minutes of training gives; the cosine runs (`*_cos*`) decay over `--budget-minutes`, so their earlier checkpoints are
 points of one budget's run, not runs of shorter budgets. Every stage resumes: an interrupted `train` continues with
 `lerobot-train --resume=true` (so does a finished run given a longer `--budget-minutes`), `eval` skips checkpoints already in the results file (JSONL, one
 line per evaluated checkpoint, appended as each finishes).
@@ -215,14 +215,18 @@ def train(args) -> None:
         raise SystemExit(f"lerobot-train failed ({proc.returncode}); see {run.parent / f'{name}_train.log'}")
 
 
+MARK_TOLERANCE_S = 60  # `eval` takes a mark's checkpoint up to a minute past it
+
+
 def _budget_spent(args, times: dict, total: int) -> bool:
-    """The run's last checkpoint inside the budget is written: the step count is reached, the
-    budget is spent, or the next checkpoint (at the mean pace so far) would land past it."""
+    """The run's last checkpoint that the budget's mark can use is written: the step count is
+    reached, or the next checkpoint (at the mean pace so far) would land more than
+    `MARK_TOLERANCE_S` past the budget."""
     if not times:
         return False
     last = max(times.values())
     pace = last / len(times)  # seconds per checkpoint interval so far
-    return max(map(int, times)) >= total or last + pace > args.budget_minutes * 60
+    return max(map(int, times)) >= total or last + pace > args.budget_minutes * 60 + MARK_TOLERANCE_S
 
 
 def _note_checkpoints(run: Path, times: dict, offset: float, start: float, times_file: Path) -> None:
@@ -247,7 +251,7 @@ def evaluate(args) -> None:
     steps = sorted(map(int, times))
     for mark in args.marks:
         # The checkpoint nearest the mark, never more than a minute past it (a budget is a budget).
-        within = [s for s in steps if times[str(s)] <= 60 * (mark + 1)] or steps[:1]
+        within = [s for s in steps if times[str(s)] <= 60 * mark + MARK_TOLERANCE_S] or steps[:1]
         step = min(within, key=lambda s: abs(times[str(s)] / 60 - mark))
         if (args.policy, args.seed, args.run, step) in done:
             continue

@@ -111,7 +111,7 @@ def test_camera_curve_reports_the_command_a_run_ran_and_searches_acts_rate_whole
     assert not any(f.endswith("=1e-4") and "lr" in f for f in flags)
 
 
-def test_camera_curve_stops_after_the_last_checkpoint_inside_the_budget():
+def test_camera_curve_stops_after_the_last_checkpoint_its_budget_mark_can_use():
     cc = load("camera_curve")
 
     class Args:
@@ -121,5 +121,7 @@ def test_camera_curve_stops_after_the_last_checkpoint_inside_the_budget():
     assert not cc._budget_spent(Args, {"337": 360.0, "674": 700.0, "1011": 1010.0, "1348": 1315.0}, 2022)
     assert cc._budget_spent(Args, {"337": 360.0, "674": 700.0, "1011": 1010.0, "1348": 1315.0, "1685": 1640.0}, 2022)
     assert cc._budget_spent(Args, {"162": 260.0, "972": 1505.0}, 972)  # the step count reached
+    # the next checkpoint due within the minute past the budget that the 30-minute mark accepts
+    assert not cc._budget_spent(Args, {"337": 320.0, "674": 615.0, "1011": 905.0, "1348": 1220.0, "1685": 1505.0}, 2022)
     Args.budget_minutes = 45  # a longer budget resumes the same run
     assert not cc._budget_spent(Args, {"337": 360.0, "674": 700.0, "1011": 1010.0, "1348": 1315.0, "1685": 1640.0}, 3033)

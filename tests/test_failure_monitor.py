@@ -191,13 +191,35 @@ def test_the_combination_separates_what_it_was_fitted_on_and_alarms_once(tmp_pat
 
 
 # ------------------------------------------------------------------------------ evaluation
-from lerobot_policy_viper.stability.failure_eval import auroc, elapsed_threshold, evaluate, failure_step  # noqa: E402
+from lerobot_policy_viper.stability.failure_eval import (  # noqa: E402
+    auroc, elapsed_threshold, evaluate, failure_step, search_certain_step)
 
 
 def test_failure_step_is_where_the_stage_reward_stopped_rising():
     assert failure_step([0, 1, 1, 2, 2, 2, 1, 2], success=False) == 4  # last rise at step 3
     assert failure_step([0, 0, 0], success=False) == 0
     assert failure_step([0, 1, 4], success=True) is None
+
+
+def test_failure_becomes_certain_after_the_last_restart_that_still_succeeds():
+    def restarts_succeed_until(last):
+        tried = []
+
+        def rescues(t):
+            tried.append(t)
+            return t <= last
+        return rescues, tried
+
+    rescues, tried = restarts_succeed_until(260)  # recoverable past the failure step: walk forward
+    assert search_certain_step(160, 600, 50, rescues) == 310 and tried == [160, 210, 260, 310]
+    rescues, tried = restarts_succeed_until(70)  # certain before the stage reward's last rise: walk back
+    assert search_certain_step(170, 600, 50, rescues) == 120 and tried == [170, 120, 70]
+    rescues, tried = restarts_succeed_until(-1)  # no restart rescues it: certain from the start
+    assert search_certain_step(170, 600, 50, rescues) == 0 and tried == [170, 120, 70, 20]
+    rescues, tried = restarts_succeed_until(10_000)  # every restart succeeds: the step limit
+    assert search_certain_step(450, 600, 50, rescues) == 600 and tried == [450, 500, 550]
+    rescues, tried = restarts_succeed_until(560)  # the last rise at the final step: nothing left to restart there
+    assert search_certain_step(600, 600, 50, rescues) == 600 and tried == [550]
 
 
 def test_auroc_is_the_rank_statistic():

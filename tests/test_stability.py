@@ -479,10 +479,10 @@ def test_failure_cli_records_signals_and_failure_steps_and_reports(trained, tmp_
     reference = json.loads((tmp_path / "reference_TransferCube-v0.json").read_text())  # what progress_lag followed
     assert reference["stride"] == 2 and 1 <= len(reference["states"]) <= 20
     # Restart labels on the scored (second) half of the seeds only: a 3-step model cannot succeed
-    # from any restart, so failure is certain at its failure step, and the replays reproduce it.
+    # from any restart, so failure was certain from the start, and the replays reproduce it.
     for r in rows:
         if r["seed"] == 100001:
-            assert r["certain_failure_step"] == r["failure_step"] and r["restarts"] == 1 and r["replayed"], r
+            assert r["certain_failure_step"] == 0 and r["restarts"] == int(r["failure_step"] > 0) and r["replayed"], r
         else:
             assert "certain_failure_step" not in r
     text = (dest / "README.md").read_text()

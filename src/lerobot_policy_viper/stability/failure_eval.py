@@ -9,8 +9,9 @@ warning must precede: lead = failure step - alarm step (positive: warned before 
 
 Certain failure step (`certain_failure_step`, on the scored seeds' failures): a stall is not yet a
 certain failure if restarting the policy there (histories cleared, the simulation as it was)
-still succeeds. Restarts every `RESTART_EVERY` steps from the failure step find the first step from
-which it no longer does; the lead against it is reported beside the lead against the failure step.
+still succeeds, and a failure may be certain before the reward's last rise. Restarts on a grid of
+`RESTART_EVERY` steps through the failure step find the first step after the last restart that
+still succeeds; the lead against it is reported beside the lead against the failure step.
 
 Scores, on held-out episodes only:
 - AUROC at step t of "this episode will fail", among the episodes still running at t, for the
@@ -67,14 +68,12 @@ RESTART_EVERY = 50  # steps between the restarts that label when a failure becam
 
 def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, failure_at: int, perturb=None,
                          override=None, every: int = RESTART_EVERY) -> dict:
-    """When a failed episode could no longer succeed: the first of the steps failure_at,
-    failure_at + every, ... from which restarting the policy (its histories cleared, the
-    simulation as it was at that step, perturbations as in the episode) does not succeed within
-    `max_steps`; `max_steps` if every restart succeeds. The episode is replayed to get the
-    simulation states; `replayed` says whether the replay failed at the same step (the policy and
-    the simulation are deterministic, so it should). A failing restart is taken to mean that later
-    ones fail too (not checked)."""
-    points = list(range(failure_at, max_steps, every))
+    """When a failed episode could no longer succeed: restarts of the policy (its histories
+    cleared, the simulation as it was at that step, perturbations as in the episode) on the grid
+    of steps `failure_at` + k * `every` (see `search_certain_step`). The episode is replayed to get
+    the simulation states; `replayed` says whether the replay failed at the same step (the policy
+    and the simulation are deterministic, so it should)."""
+    points = [*range(failure_at % every, max_steps, every)]
     states = {}
 
     def snapshot(t, e):
@@ -83,18 +82,37 @@ def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, fail
         return perturb(t, e) if perturb is not None else False
 
     replay = run_episode(policy, pre, post, env, seed, max_steps, perturb=snapshot, override=override)
-    certain, restarts = max_steps, 0
-    for t in points:
-        if t not in states:  # the replay ended before t (the simulation went unstable)
-            certain = t
-            break
+    restarts = 0
+
+    def rescues(t: int) -> bool:
+        nonlocal restarts
+        if t == 0 or t not in states:  # step 0 is the episode itself; no state: the replay ended before t
+            return False
         restarts += 1
-        if not run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=override,
-                           start=(t, states[t])).success:
-            certain = t
-            break
+        return run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=override,
+                           start=(t, states[t])).success
+
+    certain = search_certain_step(failure_at, max_steps, every, rescues)
     replayed = not replay.success and failure_step(replay.rewards, False) == failure_at
     return {"certain_failure_step": certain, "restarts": restarts, "replayed": replayed}
+
+
+def search_certain_step(failure_at: int, max_steps: int, every: int, rescues) -> int:
+    """The first step of the grid `failure_at` + k * `every` (k of either sign, 0 <= step <
+    `max_steps`) from which a restart fails, after the last one that succeeds: walking forward
+    from the failure step while restarts succeed (`max_steps` if all do), or, when the restart at
+    the failure step fails, backward while they fail (a failure can be certain before the stage
+    reward's last rise; 0 if none succeeds, since a restart at step 0 is the episode itself). A
+    failing restart is taken to mean that later ones fail too, a succeeding one that earlier ones
+    succeed (not checked). `rescues(t)`: whether the restart at step t succeeds."""
+    if failure_at < max_steps and rescues(failure_at):
+        return next((t for t in range(failure_at + every, max_steps, every) if not rescues(t)), max_steps)
+    certain = min(failure_at, max_steps)
+    for t in range(certain - every, 0, -every):
+        if rescues(t):
+            return certain
+        certain = t
+    return 0
 
 
 def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], perturb_step: int, results: Path,
@@ -308,8 +326,9 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
         if labelled:
             gaps = [r["certain_failure_step"] - r["failure_step"] for r in labelled]
             lines += ["", f"Failure certain (restart labels, every {RESTART_EVERY} steps) for {len(labelled)} held-out "
-                      f"failures: {sum(g > 0 for g in gaps)} recoverable past their failure step, median "
-                      f"{float(np.median(gaps))} steps later; replays that reproduced the episode: "
+                      f"failures: {sum(g > 0 for g in gaps)} recoverable past their failure step, "
+                      f"{sum(g < 0 for g in gaps)} certain before it, median {float(np.median(gaps))} steps "
+                      f"after it; replays that reproduced the episode: "
                       f"{sum(r['replayed'] for r in labelled)} / {len(labelled)}."]
         curves = result["auroc_by_step"]
         steps = list(next(iter(curves.values())))

@@ -300,7 +300,8 @@ def report(args) -> None:
     summary = {"task": TASK, "data": "50 scripted demos, 96x128 top camera + joints, no environment state",
                "eval": f"{args.episodes} episodes, seeds {EVAL_SEED}+, lerobot-eval, env viper_aloha pixels_agent_pos",
                "machine": machine(), "policies": {}}
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(6.5, 5.2))
+    cpus = {r.get("train_cpu") or "CPU not recorded" for r in rows}
     for policy in POLICIES:
         runs = sorted({(r.get("seed", SEED), r.get("run", 1)) for r in rows if r["policy"] == policy})
         for seed, run in runs:
@@ -315,15 +316,16 @@ def report(args) -> None:
             y = [r["success_pct"] for r in pts]
             err = [[r["success_pct"] - r["wilson95_pct"][0] for r in pts], [r["wilson95_pct"][1] - r["success_pct"] for r in pts]]
             cpu = pts[0].get("train_cpu") or "CPU not recorded"
-            label = f"{policy} seed {seed}" + ("" if latest else f" run {run} (earlier)") + f" [{cpu}]"
+            label = f"{policy} seed {seed}" + ("" if latest else f" run {run} (earlier)") + (f" [{cpu}]" if len(cpus) > 1 else "")
             ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=label, alpha=1.0 if latest else 0.45,
                         linestyle="-" if latest else "--")
     ax.set_xlabel("training wall-clock (min, 2-core CPU)")
     ax.set_ylabel(f"success % ({args.episodes} held-out seeds, Wilson 95%)")
     ax.set_ylim(-2, 102)
-    ax.set_title(f"{TASK}, camera 96x128 + joints")
+    ax.set_title(f"{TASK}, camera 96x128 + joints" + (f"\ntrained on {cpus.pop()}" if len(cpus) == 1 else ""),
+                 fontsize="small")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="x-small")
+    ax.legend(fontsize="x-small", loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)  # below the axes
     fig.tight_layout()
     dest = args.dest
     dest.mkdir(parents=True, exist_ok=True)

@@ -67,7 +67,7 @@ RESTART_EVERY = 50  # steps between the restarts that label when a failure becam
 
 
 def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, failure_at: int, perturb=None,
-                         override=None, every: int = RESTART_EVERY) -> dict:
+                         override=None, every: int = RESTART_EVERY, perturb_at: int = 0) -> dict:
     """When a failed episode could no longer succeed: restarts of the policy (its histories
     cleared, the simulation as it was at that step, perturbations as in the episode) on the grid
     of steps `failure_at` + k * `every` (see `search_certain_step`). The episode is replayed to get
@@ -92,27 +92,29 @@ def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, fail
         return run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=override,
                            start=(t, states[t])).success
 
-    certain = search_certain_step(failure_at, max_steps, every, rescues)
+    certain = search_certain_step(failure_at, max_steps, every, rescues, floor=perturb_at)
     replayed = not replay.success and failure_step(replay.rewards, False) == failure_at
     return {"certain_failure_step": certain, "restarts": restarts, "replayed": replayed}
 
 
-def search_certain_step(failure_at: int, max_steps: int, every: int, rescues) -> int:
+def search_certain_step(failure_at: int, max_steps: int, every: int, rescues, floor: int = 0) -> int:
     """The first step of the grid `failure_at` + k * `every` (k of either sign, 0 <= step <
     `max_steps`) from which a restart fails, after the last one that succeeds: walking forward
     from the failure step while restarts succeed (`max_steps` if all do), or, when the restart at
     the failure step fails, backward while they fail (a failure can be certain before the stage
     reward's last rise; 0 if none succeeds, since a restart at step 0 is the episode itself). A
     failing restart is taken to mean that later ones fail too, a succeeding one that earlier ones
-    succeed (not checked). `rescues(t)`: whether the restart at step t succeeds."""
+    succeed (not checked). `rescues(t)`: whether the restart at step t succeeds. `floor`: no
+    earlier label (a perturbation's step: before it nothing had gone wrong yet, and a restart
+    before it meets the same perturbation)."""
     if failure_at < max_steps and rescues(failure_at):
         return next((t for t in range(failure_at + every, max_steps, every) if not rescues(t)), max_steps)
     certain = min(failure_at, max_steps)
-    for t in range(certain - every, 0, -every):
+    for t in range(certain - every, max(floor, 0), -every):
         if rescues(t):
             return certain
         certain = t
-    return 0
+    return min(floor, certain)
 
 
 def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], perturb_step: int, results: Path,
@@ -179,12 +181,20 @@ def _label_certain_failures(policy, pre, post, env, task, label, perturb_step, r
     for r in todo:
         perturb, override = _hooks(r["kind"], perturb_step)
         r.update(certain_failure_step(policy, pre, post, env, r["seed"], r.get("max_steps", EPISODE_STEPS),
-                                      r["failure_step"], perturb=perturb, override=override))
+                                      r["failure_step"], perturb=perturb, override=override,
+                                      perturb_at=min(r.get("perturb_step") or 0, r["failure_step"])))
         log(f"{label} {r['kind']} seed {r['seed']}: failure certain at step {r['certain_failure_step']} "
             f"(failure step {r['failure_step']}, {r['restarts']} restarts, replayed: {r['replayed']})")
         tmp = results.with_suffix(".tmp")  # rewritten whole after each label: a crash loses nothing recorded
         tmp.write_text("".join(json.dumps(row) + "\n" for row in rows))
         tmp.replace(results)
+
+
+def certain_step(row: dict) -> int:
+    """A labelled failure's certain step, never before its perturbation (rows labelled before the
+    search stopped there may hold an earlier one)."""
+    floor = min(row.get("perturb_step") or 0, row["failure_step"])
+    return max(row["certain_failure_step"], floor)
 
 
 def auroc(scores: np.ndarray, failed: np.ndarray) -> float | None:
@@ -219,7 +229,7 @@ def _rule_summary(rows: list[dict], alarm_steps: list[int | None]) -> dict:
     leads = [r["failure_step"] - a for r, a in fails if a is not None]
     # against the step from which the failure was certain (restart labels), where the rows have it
     labelled = [(r, a) for r, a in fails if "certain_failure_step" in r]
-    certain = [r["certain_failure_step"] - a for r, a in labelled if a is not None]
+    certain = [certain_step(r) - a for r, a in labelled if a is not None]
     return {"false_alarm_rate": round(sum(a is not None for a in succ) / len(succ), 3) if succ else None,
             "recall": round(sum(a is not None for _, a in fails) / len(fails), 3) if fails else None,
             "recall_before_failure_step": round(sum(x > 0 for x in leads) / len(fails), 3) if fails else None,
@@ -324,7 +334,7 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
                          f"{s['median_lead_steps']} | {s['recall_before_certain']} | {s['median_lead_certain_steps']} |")
         labelled = [r for r in task_rows if r["seed"] not in train and "certain_failure_step" in r]
         if labelled:
-            gaps = [r["certain_failure_step"] - r["failure_step"] for r in labelled]
+            gaps = [certain_step(r) - r["failure_step"] for r in labelled]
             lines += ["", f"Failure certain (restart labels, every {RESTART_EVERY} steps) for {len(labelled)} held-out "
                       f"failures: {sum(g > 0 for g in gaps)} recoverable past their failure step, "
                       f"{sum(g < 0 for g in gaps)} certain before it, median {float(np.median(gaps))} steps "

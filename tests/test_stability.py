@@ -479,10 +479,12 @@ def test_failure_cli_records_signals_and_failure_steps_and_reports(trained, tmp_
     reference = json.loads((tmp_path / "reference_TransferCube-v0.json").read_text())  # what progress_lag followed
     assert reference["stride"] == 2 and 1 <= len(reference["states"]) <= 20
     # Restart labels on the scored (second) half of the seeds only: a 3-step model cannot succeed
-    # from any restart, so failure was certain from the start, and the replays reproduce it.
+    # from any restart, so failure was certain from the start (from the push, for pushed episodes),
+    # and the replays reproduce it.
     for r in rows:
         if r["seed"] == 100001:
-            assert r["certain_failure_step"] == 0 and r["restarts"] == int(r["failure_step"] > 0) and r["replayed"], r
+            floor = min(r["perturb_step"] or 0, r["failure_step"])
+            assert r["certain_failure_step"] == floor and r["restarts"] == int(r["failure_step"] > 0) and r["replayed"], r
         else:
             assert "certain_failure_step" not in r
     text = (dest / "README.md").read_text()

@@ -20,10 +20,12 @@ Checkpoints: `lerobot-train` saves every `--save-minutes` of training, expressed
 time at which each checkpoint appears is recorded too (`checkpoint_times.json`), and the curve
 uses it; training stops after the last checkpoint that the budget's mark can use (at most a
 minute past it, as `eval` takes them). Under a constant learning rate (the runs before 2026-12-21)
-a checkpoint at 20 minutes is what 20 minutes of training gives; the cosine runs (`*_cos*`) decay over `--budget-minutes`, so their earlier checkpoints are
-points of one budget's run, not runs of shorter budgets. Every stage resumes: an interrupted `train` continues with
-`lerobot-train --resume=true` (so does a finished run given a longer `--budget-minutes`), `eval` skips checkpoints already in the results file (JSONL, one
-line per evaluated checkpoint, appended as each finishes).
+a checkpoint at 20 minutes is what 20 minutes of training gives; the cosine runs (`*_cos*`) decay
+over `--budget-minutes`, so their earlier checkpoints are points of one budget's run, not runs of
+shorter budgets. Every stage resumes: an interrupted `train` continues with `lerobot-train
+--resume=true` (so does a finished run given a longer `--budget-minutes`), `eval` skips
+checkpoints already in the results file (JSONL, one line per evaluated checkpoint, appended as
+each finishes).
 """
 
 import argparse

@@ -182,7 +182,7 @@ def _label_certain_failures(policy, pre, post, env, task, label, perturb_step, r
         perturb, override = _hooks(r["kind"], perturb_step)
         r.update(certain_failure_step(policy, pre, post, env, r["seed"], r.get("max_steps", EPISODE_STEPS),
                                       r["failure_step"], perturb=perturb, override=override,
-                                      perturb_at=min(r.get("perturb_step") or 0, r["failure_step"])))
+                                      perturb_at=_label_floor(r)))
         log(f"{label} {r['kind']} seed {r['seed']}: failure certain at step {r['certain_failure_step']} "
             f"(failure step {r['failure_step']}, {r['restarts']} restarts, replayed: {r['replayed']})")
         tmp = results.with_suffix(".tmp")  # rewritten whole after each label: a crash loses nothing recorded
@@ -190,11 +190,15 @@ def _label_certain_failures(policy, pre, post, env, task, label, perturb_step, r
         tmp.replace(results)
 
 
+def _label_floor(row: dict) -> int:
+    """The earliest step a failure's certain step may be: its perturbation's (0 unperturbed)."""
+    return min(row.get("perturb_step") or 0, row["failure_step"])
+
+
 def certain_step(row: dict) -> int:
     """A labelled failure's certain step, never before its perturbation (rows labelled before the
     search stopped there may hold an earlier one)."""
-    floor = min(row.get("perturb_step") or 0, row["failure_step"])
-    return max(row["certain_failure_step"], floor)
+    return max(row["certain_failure_step"], _label_floor(row))
 
 
 def auroc(scores: np.ndarray, failed: np.ndarray) -> float | None:

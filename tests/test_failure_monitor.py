@@ -299,3 +299,34 @@ def test_lead_is_also_measured_against_the_step_failure_became_certain():
     assert s["recall"] == 1.0 and s["false_alarm_rate"] == 0.0
     assert s["recall_before_failure_step"] == pytest.approx(1 / 3, abs=1e-3) and s["median_lead_steps"] == -50
     assert s["labelled_failures"] == 2 and s["recall_before_certain"] == 0.5 and s["median_lead_certain_steps"] == 25
+
+
+def test_warnable_failures_are_those_certain_late_enough_to_warn_of():
+    from lerobot_policy_viper.stability.failure_eval import _rule_summary
+
+    rows = [{"success": False, "failure_step": 0, "certain_failure_step": 0},  # doomed from the start
+            {"success": False, "failure_step": 200, "certain_failure_step": 200, "perturb_step": 120},
+            {"success": False, "failure_step": 300, "certain_failure_step": 300}]
+    s = _rule_summary(rows, [25, 150, None])
+    assert s["labelled_failures"] == 3 and s["warnable_failures"] == 2
+    assert s["recall_before_certain_warnable"] == 0.5 and s["median_lead_certain_warnable_steps"] == 50
+
+
+def test_the_report_opens_with_every_task_against_the_goal():
+    from lerobot_policy_viper.stability.failure_eval import summary_table, task_summary
+
+    rng = np.random.default_rng(0)
+    rows = synthetic_rows(rng, range(60))
+    for r in rows:
+        if not r["success"]:
+            r["certain_failure_step"] = 160
+    result = evaluate(rows, train_seeds=set(range(30)), target=0.1, grid=range(0, 400, 50))
+    s = task_summary("T", result)
+    assert s["held_out"] == 30 and s["failures"] == 10 and s["warnable"] == 10
+    curve = result["auroc_by_step"]["combination"]
+    assert s["auroc_min"] == min(v for t, v in curve.items() if t >= 50 and v is not None)
+    assert s["goal_met"]["auroc"] is False  # nothing separates before step 100 in these episodes
+    weak = {**s, "task": "U", "held_out": 40}
+    table = summary_table([s, weak])
+    assert table[0] == "## Against the goal" and any(line.startswith("| T | 30 (10) |") for line in table)
+    assert any("no: auroc" in line for line in table) and "Held-out episodes in all: 70." in table

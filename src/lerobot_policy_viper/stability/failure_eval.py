@@ -64,6 +64,8 @@ def split_seeds(seeds, train_fraction: float = 0.5) -> tuple[list[int], list[int
 
 
 RESTART_EVERY = 50  # steps between the restarts that label when a failure became certain
+WARNABLE_AFTER = 50  # the goal's lead: a failure certain before this step cannot be warned of that early
+GOAL_AUROC, GOAL_LEAD = 0.85, 50  # the goal: AUROC from step WARNABLE_AFTER on, median lead at the target rate
 
 
 def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, failure_at: int, perturb=None,
@@ -234,6 +236,9 @@ def _rule_summary(rows: list[dict], alarm_steps: list[int | None]) -> dict:
     # against the step from which the failure was certain (restart labels), where the rows have it
     labelled = [(r, a) for r, a in fails if "certain_failure_step" in r]
     certain = [certain_step(r) - a for r, a in labelled if a is not None]
+    # failures that a warning could precede by the goal's lead: certain at step WARNABLE_AFTER or later
+    warnable = [(r, a) for r, a in labelled if certain_step(r) >= WARNABLE_AFTER]
+    warnable_leads = [certain_step(r) - a for r, a in warnable if a is not None]
     return {"false_alarm_rate": round(sum(a is not None for a in succ) / len(succ), 3) if succ else None,
             "recall": round(sum(a is not None for _, a in fails) / len(fails), 3) if fails else None,
             "recall_before_failure_step": round(sum(x > 0 for x in leads) / len(fails), 3) if fails else None,
@@ -241,6 +246,10 @@ def _rule_summary(rows: list[dict], alarm_steps: list[int | None]) -> dict:
             "labelled_failures": len(labelled),
             "recall_before_certain": round(sum(x > 0 for x in certain) / len(labelled), 3) if labelled else None,
             "median_lead_certain_steps": float(np.median(certain)) if certain else None,
+            "warnable_failures": len(warnable),
+            "recall_before_certain_warnable": round(sum(x > 0 for x in warnable_leads) / len(warnable), 3)
+            if warnable else None,
+            "median_lead_certain_warnable_steps": float(np.median(warnable_leads)) if warnable_leads else None,
             "failures": len(fails), "successes": len(succ)}
 
 
@@ -290,6 +299,53 @@ def evaluate(rows: list[dict], train_seeds: set[int], target: float = 0.1, grid:
     }
 
 
+def task_summary(task: str, result: dict) -> dict:
+    """One task's scores against the goal: the combination's AUROC from step `WARNABLE_AFTER` on
+    (wherever both outcomes still run), its held-out false alarms and median lead to the step failure
+    became certain, and that lead for the elapsed rule."""
+    auc = [v for t, v in result["auroc_by_step"]["combination"].items() if t >= WARNABLE_AFTER and v is not None]
+    rules = result["rules"]
+    combo = rules["combination"]
+    elapsed = next(s for name, s in rules.items() if name.startswith("elapsed"))
+    lead, elapsed_lead = combo["median_lead_certain_steps"], elapsed["median_lead_certain_steps"]
+    met = {"auroc": bool(auc) and min(auc) >= GOAL_AUROC,
+           "false_alarms": combo["false_alarm_rate"] is not None and combo["false_alarm_rate"] <= 0.1,
+           "lead": lead is not None and lead >= GOAL_LEAD,
+           "beats_elapsed": lead is not None and (elapsed_lead is None or lead > elapsed_lead)}
+    return {"task": task, "held_out": result["test_episodes"], "failures": combo["failures"],
+            "auroc_min": min(auc) if auc else None, "auroc_median": float(np.median(auc)) if auc else None,
+            "false_alarm_rate": combo["false_alarm_rate"], "median_lead_certain": lead,
+            "warnable": combo["warnable_failures"], "labelled": combo["labelled_failures"],
+            "recall_before_certain_warnable": combo["recall_before_certain_warnable"],
+            "elapsed_median_lead_certain": elapsed_lead, "goal_met": met}
+
+
+def summary_table(summaries: list[dict]) -> list[str]:
+    """The report's first table: every task against the goal, and the held-out episodes in all."""
+    if not summaries:
+        return []
+
+    def f(v):
+        return "-" if v is None else f"{v:.2f}" if isinstance(v, float) else str(v)
+
+    lines = ["## Against the goal", "",
+             f"Goal: AUROC >= {GOAL_AUROC} from step {WARNABLE_AFTER} on, median lead >= {GOAL_LEAD} steps (to the "
+             "step failure became certain) at <= 10% held-out false alarms, and more lead than the elapsed rule. "
+             f"Warnable: held-out failures certain at step {WARNABLE_AFTER} or later (no rule can warn of the others "
+             f"{WARNABLE_AFTER} steps ahead).", "",
+             "| task | held out (failures) | AUROC from step 50: min / median | false alarms | median lead to certain "
+             "| elapsed rule's lead | warnable / labelled | warned before certain (warnable) | goal met |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        missed = [k for k, ok in s["goal_met"].items() if not ok]
+        lines.append(f"| {s['task']} | {s['held_out']} ({s['failures']}) | {f(s['auroc_min'])} / {f(s['auroc_median'])} "
+                     f"| {f(s['false_alarm_rate'])} | {f(s['median_lead_certain'])} | "
+                     f"{f(s['elapsed_median_lead_certain'])} | {s['warnable']} / {s['labelled']} | "
+                     f"{f(s['recall_before_certain_warnable'])} | {'yes' if not missed else 'no: ' + ', '.join(missed)} |")
+    lines += ["", f"Held-out episodes in all: {sum(s['held_out'] for s in summaries)}.", ""]
+    return lines
+
+
 def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target: float = 0.1, command: str = "",
                  machine: str = "") -> list[Path]:
     """Per task: the combination fitted on the first `train_fraction` of its seeds (saved as
@@ -309,7 +365,7 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
              "Per task the combination is fitted on the first half of the seeds and scored on the other half (held out); "
              f"alarm threshold at {int(100 * target)}% false alarms on the training seeds. Lead = failure step "
              "(after the stage reward's last rise) - alarm step.", ""]
-    written = []
+    written, summaries = [], []
     for ax, task in zip(axes[0], tasks, strict=True):
         task_rows = [r for r in rows if r["task"] == task]
         train = set(split_seeds({r["seed"] for r in task_rows}, train_fraction)[0])
@@ -324,6 +380,7 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
                 raise FileNotFoundError(f"{reference}: the progress_lag reference of {task}'s episodes is missing.")
             ref = json.loads(reference.read_text())
             combo.reference, combo.reference_stride = ref["states"], ref["stride"]
+        summaries.append(task_summary(task, result))
         combo.save(dest / f"failure_monitor_{task}.json")
         written.append(dest / f"failure_monitor_{task}.json")
         lines += [f"## {task}", "", f"{result['train_episodes']} training episodes, {result['test_episodes']} held out "
@@ -361,6 +418,8 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
     axes[0][-1].legend(fontsize="x-small")
     fig.tight_layout()
     fig.savefig(dest / "failure_auroc.png", dpi=110)
+    head = 6  # after the title, the command and the rule's description
+    lines[head:head] = summary_table(summaries)
     notes = sorted({r.get("note") or "not recorded" for r in rows})
     lines += ["## What shared the machine", "", *[f"- {n}" for n in notes], ""]
     (dest / "README.md").write_text("\n".join(lines))

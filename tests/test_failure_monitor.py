@@ -191,6 +191,28 @@ def test_the_combination_separates_what_it_was_fitted_on_and_alarms_once(tmp_pat
 
 
 # ------------------------------------------------------------------------------ evaluation
+def test_the_threshold_by_step_follows_how_high_successes_score_by_then(tmp_path):
+    from lerobot_policy_viper.stability.failure_monitor import threshold_by_step
+
+    steps = np.arange(200)
+    # every success's score rises with time; one ends early; a failure that jumps early stays below
+    # their end scores (where one constant sits) but above what successes score at that step
+    successes = [(steps, 0.2 + 0.6 * steps / 200 + 0.01 * i) for i in range(10)]
+    successes.append((steps[:80], 0.2 + 0.6 * steps[:80] / 200))
+    curve = threshold_by_step(successes, 0.1, stride=25)
+    assert len(curve) == 8 and all(a <= b for a, b in zip(curve, curve[1:]))  # one per bin, non-decreasing
+    alarms = [(sc > np.asarray(curve)[np.minimum(st // 25, 7)]).any() for st, sc in successes]
+    assert sum(alarms) <= 1  # at most 10% of the 11 successes
+    assert curve[0] < 0.4 < curve[-1]  # a score of 0.5 at step 10 is over the curve, not over the end
+    combo = Combination([0.0], [0.0], [1.0], threshold=float(curve[-1]), false_alarm_target=0.1, signals=(),
+                        threshold_curve=curve)
+    assert combo.threshold_at(10) == curve[0] and combo.threshold_at(10_000) == curve[-1]
+    assert list(combo.threshold_at(np.array([0, 30]))) == curve[:2]
+    combo.save(tmp_path / "c.json")
+    assert Combination.load(tmp_path / "c.json").threshold_curve == curve
+    assert Combination([0.0], [0.0], [1.0], threshold=0.3, false_alarm_target=0.1).threshold_at(5) == 0.3
+
+
 from lerobot_policy_viper.stability.failure_eval import (  # noqa: E402
     auroc, elapsed_threshold, evaluate, failure_step, search_certain_step)
 
@@ -306,9 +328,10 @@ def test_warnable_failures_are_those_certain_late_enough_to_warn_of():
 
     rows = [{"success": False, "failure_step": 0, "certain_failure_step": 0},  # doomed from the start
             {"success": False, "failure_step": 200, "certain_failure_step": 200, "perturb_step": 120},
-            {"success": False, "failure_step": 300, "certain_failure_step": 300}]
-    s = _rule_summary(rows, [25, 150, None])
-    assert s["labelled_failures"] == 3 and s["warnable_failures"] == 2
+            {"success": False, "failure_step": 300, "certain_failure_step": 300},
+            {"success": False, "failure_step": 150, "certain_failure_step": 120, "perturb_step": 120}]  # at the push
+    s = _rule_summary(rows, [25, 150, None, 130])
+    assert s["labelled_failures"] == 4 and s["warnable_failures"] == 2
     assert s["recall_before_certain_warnable"] == 0.5 and s["median_lead_certain_warnable_steps"] == 50
 
 
@@ -330,3 +353,12 @@ def test_the_report_opens_with_every_task_against_the_goal():
     table = summary_table([s, weak])
     assert table[0] == "## Against the goal" and any(line.startswith("| T | 30 (10) |") for line in table)
     assert any("no: auroc" in line for line in table) and "Held-out episodes in all: 70." in table
+
+
+def test_a_pushed_failure_is_never_certain_before_its_push():
+    from lerobot_policy_viper.stability.failure_eval import certain_step
+
+    # the stage reward never rose (failure step 0), then the push at 120: nothing was wrong before it
+    assert certain_step({"failure_step": 0, "perturb_step": 120, "certain_failure_step": 0}) == 120
+    assert certain_step({"failure_step": 0, "perturb_step": None, "certain_failure_step": 0}) == 0
+    assert certain_step({"failure_step": 300, "perturb_step": 120, "certain_failure_step": 250}) == 250

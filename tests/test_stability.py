@@ -483,8 +483,9 @@ def test_failure_cli_records_signals_and_failure_steps_and_reports(trained, tmp_
     # and the replays reproduce it.
     for r in rows:
         if r["seed"] == 100001:
-            floor = min(r["perturb_step"] or 0, r["failure_step"])
-            assert r["certain_failure_step"] == floor and r["restarts"] == int(r["failure_step"] > 0) and r["replayed"], r
+            floor = r["perturb_step"] or 0  # the push, also where the reward stalled before it
+            start = max(r["failure_step"], floor)  # the first restart: the failure step or the push
+            assert r["certain_failure_step"] == floor and r["restarts"] == int(start > 0) and r["replayed"], r
         else:
             assert "certain_failure_step" not in r
     text = (dest / "README.md").read_text()

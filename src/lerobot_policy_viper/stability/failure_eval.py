@@ -18,13 +18,15 @@ Scores, on held-out episodes only:
   combination's score and for each signal's running maximum alone, and for the elapsed rule
   (whose score, t itself, is the same for every running episode: its AUROC at a fixed t is 0.5;
   it separates only through which episodes are still running, which is why it is scored as a rule);
-- at the threshold fitted for `false_alarm_target` false alarms on the training seeds: the
+- at the threshold fitted for `false_alarm_target` false alarms on the training seeds (the
+  monitor's constant, and beside it a curve over the step, `threshold_by_step`): the
   held-out false-alarm rate, recall and median lead; the same for the elapsed rule (alarm at the
   step T that gives the target on the training seeds) and a random rule (alarm at a uniformly
   random re-plan with the probability that gives the target).
 """
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +35,8 @@ from ..tasks.closed_loop import make_env, run_episode
 from ..tasks.constants import EPISODE_STEPS
 from ..tasks.recording import Recording
 from .analysis import load_viper
-from .failure_monitor import REFERENCE_STRIDE, SIGNALS, SIGNALS_V1, Combination, attach, features, fit_combination
+from .failure_monitor import (REFERENCE_STRIDE, SIGNALS, SIGNALS_V1, Combination, attach, features, fit_combination,
+                              threshold_by_step)
 from .reference import Demonstrations
 from .suite import perturbation
 
@@ -75,7 +78,8 @@ def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, fail
     of steps `failure_at` + k * `every` (see `search_certain_step`). The episode is replayed to get
     the simulation states; `replayed` says whether the replay failed at the same step (the policy
     and the simulation are deterministic, so it should)."""
-    points = [*range(failure_at % every, max_steps, every)]
+    start = max(failure_at, perturb_at)  # a reward that stalled before the perturbation: search from it
+    points = [*range(start % every, max_steps, every)]
     states = {}
 
     def snapshot(t, e):
@@ -94,7 +98,7 @@ def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, fail
         return run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=override,
                            start=(t, states[t])).success
 
-    certain = search_certain_step(failure_at, max_steps, every, rescues, floor=perturb_at)
+    certain = search_certain_step(start, max_steps, every, rescues, floor=perturb_at)
     replayed = not replay.success and failure_step(replay.rewards, False) == failure_at
     return {"certain_failure_step": certain, "restarts": restarts, "replayed": replayed}
 
@@ -193,8 +197,9 @@ def _label_certain_failures(policy, pre, post, env, task, label, perturb_step, r
 
 
 def _label_floor(row: dict) -> int:
-    """The earliest step a failure's certain step may be: its perturbation's (0 unperturbed)."""
-    return min(row.get("perturb_step") or 0, row["failure_step"])
+    """The earliest step a failure's certain step may be: its perturbation's (0 unperturbed), also
+    when its stage reward stopped rising before the perturbation came (nothing had gone wrong yet)."""
+    return row.get("perturb_step") or 0
 
 
 def certain_step(row: dict) -> int:
@@ -224,9 +229,11 @@ def _score_until(row: dict, combo: Combination | None, t: int, signal: int | Non
 
 
 def _alarm_step(row: dict, combo: Combination) -> int | None:
+    """The first re-plan step whose score exceeds the combination's threshold (its curve, if it has one)."""
     scores = combo.score(features(np.asarray(row["signals"])))
-    over = np.flatnonzero(scores > combo.threshold)
-    return int(row["plan_steps"][over[0]]) if len(over) else None
+    steps = np.asarray(row["plan_steps"])
+    over = np.flatnonzero(scores > combo.threshold_at(steps))
+    return int(steps[over[0]]) if len(over) else None
 
 
 def _rule_summary(rows: list[dict], alarm_steps: list[int | None]) -> dict:
@@ -236,8 +243,10 @@ def _rule_summary(rows: list[dict], alarm_steps: list[int | None]) -> dict:
     # against the step from which the failure was certain (restart labels), where the rows have it
     labelled = [(r, a) for r, a in fails if "certain_failure_step" in r]
     certain = [certain_step(r) - a for r, a in labelled if a is not None]
-    # failures that a warning could precede by the goal's lead: certain at step WARNABLE_AFTER or later
-    warnable = [(r, a) for r, a in labelled if certain_step(r) >= WARNABLE_AFTER]
+    # failures that a warning could precede by the goal's lead: certain at step WARNABLE_AFTER or
+    # later and not at a perturbation (no monitor of the policy foresees a push)
+    warnable = [(r, a) for r, a in labelled
+                if certain_step(r) >= WARNABLE_AFTER and certain_step(r) != r.get("perturb_step")]
     warnable_leads = [certain_step(r) - a for r, a in warnable if a is not None]
     return {"false_alarm_rate": round(sum(a is not None for a in succ) / len(succ), 3) if succ else None,
             "recall": round(sum(a is not None for _, a in fails) / len(fails), 3) if fails else None,
@@ -270,8 +279,12 @@ def evaluate(rows: list[dict], train_seeds: set[int], target: float = 0.1, grid:
     train = [r for r in rows if r["seed"] in train_seeds]
     test = [r for r in rows if r["seed"] not in train_seeds]
     names = signal_names(rows)
-    combo = fit_combination([{"signals": np.asarray(r["signals"]), "failed": not r["success"]} for r in train], target,
-                            signals=names)
+    episodes = [{"signals": np.asarray(r["signals"]), "failed": not r["success"], "plan_steps": r["plan_steps"]}
+                for r in train]
+    combo = fit_combination(episodes, target, signals=names)
+    # the ablation: the same weights with a threshold curve over the step instead of one constant
+    successes = [(np.asarray(e["plan_steps"]), combo.score(features(e["signals"]))) for e in episodes if not e["failed"]]
+    curved = replace(combo, threshold_curve=threshold_by_step(successes, target, combo.threshold_stride))
     curves = {"combination": {}} | {name: {} for name in names if name != "elapsed"}
     for t in grid:
         running = [r for r in test if r["steps"] > t]
@@ -293,6 +306,7 @@ def evaluate(rows: list[dict], train_seeds: set[int], target: float = 0.1, grid:
         "train_episodes": len(train), "test_episodes": len(test), "combination": combo,
         "auroc_by_step": curves,
         "rules": {"combination": _rule_summary(test, [_alarm_step(r, combo) for r in test]),
+                  "combination, threshold by step": _rule_summary(test, [_alarm_step(r, curved) for r in test]),
                   f"elapsed (step {t_elapsed})": _rule_summary(test, [t_elapsed if r["steps"] > t_elapsed else None
                                                                       for r in test]),
                   "random": _rule_summary(test, [random_alarm(r) for r in test])},
@@ -331,8 +345,8 @@ def summary_table(summaries: list[dict]) -> list[str]:
     lines = ["## Against the goal", "",
              f"Goal: AUROC >= {GOAL_AUROC} from step {WARNABLE_AFTER} on, median lead >= {GOAL_LEAD} steps (to the "
              "step failure became certain) at <= 10% held-out false alarms, and more lead than the elapsed rule. "
-             f"Warnable: held-out failures certain at step {WARNABLE_AFTER} or later (no rule can warn of the others "
-             f"{WARNABLE_AFTER} steps ahead).", "",
+             f"Warnable: held-out failures certain at step {WARNABLE_AFTER} or later and not at their perturbation "
+             f"(no rule can warn of the others {WARNABLE_AFTER} steps ahead).", "",
              "| task | held out (failures) | AUROC from step 50: min / median | false alarms | median lead to certain "
              "| elapsed rule's lead | warnable / labelled | warned before certain (warnable) | goal met |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -363,7 +377,8 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
     lines = ["# Failure monitor: does it warn before an episode fails?", "",
              f"Command: `{command}`; machine: {machine}; episodes: {len(rows)} ({Path(results).name}).", "",
              "Per task the combination is fitted on the first half of the seeds and scored on the other half (held out); "
-             f"alarm threshold at {int(100 * target)}% false alarms on the training seeds. Lead = failure step "
+             f"alarm threshold at {int(100 * target)}% false alarms on the training seeds (the monitor's: one "
+             "constant; 'threshold by step': a curve over the step, the ablation). Lead = failure step "
              "(after the stage reward's last rise) - alarm step.", ""]
     written, summaries = [], []
     for ax, task in zip(axes[0], tasks, strict=True):

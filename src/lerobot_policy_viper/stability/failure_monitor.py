@@ -26,8 +26,10 @@ Signals, each per environment of the batch, in the model's normalised space (`SI
 The combination is a logistic regression over the running means and maxima of the signals it
 names (causal: each uses only re-plans up to now), fitted on episodes of training seeds (`fit_combination`);
 its threshold is set so that a given fraction of the training seeds' successful episodes raise
-an alarm. The monitor raises `alarm` from the first re-plan whose score exceeds it, and logs one
-line per environment when it does.
+an alarm: one constant, or (`threshold_by_step`) a curve over the control step that follows how high
+successful episodes score by then (the scores rise along every episode, so a constant set by the
+successes' end scores fires late). The monitor raises `alarm` from the first re-plan whose score
+exceeds it, and logs one line per environment when it does.
 """
 
 import json
@@ -70,6 +72,17 @@ class Combination:
     # so that a saved combination carries what its monitor needs; None when it does not use the signal.
     reference: list | None = None
     reference_stride: int = 1
+    # The threshold by control step (None: `threshold` everywhere): entry k holds for steps
+    # [k * threshold_stride, (k + 1) * threshold_stride), the last one beyond.
+    threshold_curve: list[float] | None = None
+    threshold_stride: int = 25
+
+    def threshold_at(self, step) -> np.ndarray | float:
+        """The alarm threshold at control step(s) `step`."""
+        if self.threshold_curve is None:
+            return self.threshold if np.isscalar(step) else np.full(np.shape(step), self.threshold)
+        k = np.minimum(np.asarray(step) // self.threshold_stride, len(self.threshold_curve) - 1)
+        return np.asarray(self.threshold_curve)[k]
 
     def score(self, feats: np.ndarray) -> np.ndarray:
         """Scores of `features` of this combination's signals (columns in `self.signals` order)."""
@@ -96,12 +109,14 @@ class Combination:
 
 
 def fit_combination(episodes: list[dict], false_alarm_target: float = 0.1, l2: float = 1e-2,
-                    steps: int = 500, signals: tuple[str, ...] = SIGNALS) -> Combination:
-    """Fit the combination on training episodes: each a dict with "signals" (R, len(signals)) and "failed".
+                    steps: int = 500, signals: tuple[str, ...] = SIGNALS, by_step: bool = False) -> Combination:
+    """Fit the combination on training episodes: each a dict with "signals" (R, len(signals)),
+    "failed" and, for `by_step`, "plan_steps" (R,).
 
     Every re-plan of an episode is one example labelled with the episode's outcome, weighted so
     that each episode counts once; the threshold is the (1 - false_alarm_target) quantile of the
-    successful episodes' highest score, so that about that fraction of them raise an alarm."""
+    successful episodes' highest score, so that about that fraction of them raise an alarm; with
+    `by_step`, also a threshold curve (`threshold_by_step`)."""
     if not any(e["failed"] for e in episodes) or all(e["failed"] for e in episodes):
         raise ValueError("fit_combination needs failed and successful episodes.")
     feats = [features(e["signals"]) for e in episodes]
@@ -130,7 +145,34 @@ def fit_combination(episodes: list[dict], false_alarm_target: float = 0.1, l2: f
                         fitted_on={"episodes": len(episodes), "failed": int(sum(e["failed"] for e in episodes))})
     peaks = [combo.score(f).max() for f, e in zip(feats, episodes, strict=True) if not e["failed"]]
     combo.threshold = float(np.quantile(peaks, 1.0 - false_alarm_target))
+    if by_step:
+        successes = [(np.asarray(e["plan_steps"]), combo.score(f)) for f, e in zip(feats, episodes, strict=True)
+                     if not e["failed"]]
+        combo.threshold_curve = threshold_by_step(successes, false_alarm_target, combo.threshold_stride)
     return combo
+
+
+def threshold_by_step(successes: list[tuple[np.ndarray, np.ndarray]], false_alarm_target: float,
+                      stride: int = 25) -> list[float]:
+    """A threshold curve over the control step from successful episodes' (plan steps, scores):
+    entry k is a quantile, over the successes, of each one's highest score up to the end of bin k
+    (an episode that ended before holds its last); the quantile is the lowest on a grid from
+    1 - `false_alarm_target` up to 1 at which at most that fraction of the successes ever exceed
+    the curve (at 1 none does: the curve is their running maximum's envelope)."""
+    end = max(int(steps[-1]) for steps, _ in successes) + 1
+    bins = np.arange(stride - 1, end + stride - 1, stride)  # the last step of each bin
+    running = np.stack([np.maximum.accumulate(scores)[np.clip(np.searchsorted(steps, bins, "right") - 1, 0, None)]
+                        for steps, scores in successes])  # (episodes, bins): highest score up to each bin's end
+
+    def false_alarms(curve):
+        return np.mean([(scores > curve[np.minimum(steps // stride, len(curve) - 1)]).any()
+                        for steps, scores in successes])
+
+    for level in np.linspace(1.0 - false_alarm_target, 1.0, 21):
+        curve = np.quantile(running, level, axis=0)
+        if false_alarms(curve) <= false_alarm_target:
+            return curve.tolist()
+    return running.max(0).tolist()
 
 
 class Progress:
@@ -309,10 +351,11 @@ class FailureMonitor:
         self.scores.append(score)
         if self.alarm_step is None:
             self.alarm_step = np.full(b, -1)
-        new = (score > self.combination.threshold) & (self.alarm_step < 0)
+        threshold = self.combination.threshold_at(self.step)
+        new = (score > threshold) & (self.alarm_step < 0)
         for env in np.flatnonzero(new):
             logging.warning(f"Viper failure monitor: alarm at step {self.step} (env {env}, score {score[env]:.2f} > "
-                            f"{self.combination.threshold:.2f})")
+                            f"{threshold:.2f})")
         self.alarm_step = np.where(new, self.step, self.alarm_step)
 
     def episode_signals(self, env: int = 0) -> np.ndarray:

@@ -14,8 +14,6 @@ Perturbations: push:STEP:OBJECT:DX,DY,DZ | joints:STEP:ARM:RADIANS[,..6] | gripp
 
 import argparse
 import json
-import os
-import platform
 import shlex
 import sys
 from pathlib import Path
@@ -116,7 +114,9 @@ def _per_task(pairs: list[str], flag: str) -> dict[str, str]:
 
 def _provenance() -> tuple[str, str]:
     """(this command line, this machine) for the reports."""
-    return "viper-stability " + shlex.join(sys.argv[1:]), f"{platform.machine()} {os.cpu_count()}-core CPU"
+    from ..bench.machine import machine
+
+    return "viper-stability " + shlex.join(sys.argv[1:]), machine()
 
 
 def suite(args) -> int:

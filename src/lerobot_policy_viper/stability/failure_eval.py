@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..bench.machine import machine
 from ..tasks.closed_loop import make_env, run_episode
 from ..tasks.constants import EPISODE_STEPS
 from ..tasks.recording import Recording
@@ -152,7 +153,7 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
                        "max_reward": ep.max_reward, "perturb_step": None if kind == "none" else perturb_step,
                        "plan_steps": list(monitor.plan_steps), "signal_names": list(SIGNALS),
                        "signals": np.round(monitor.episode_signals(), 6).tolist(), "checkpoint": str(checkpoint),
-                       "note": note}
+                       "note": note, "machine": machine()}
                 with open(results, "a") as f:
                     f.write(json.dumps(row) + "\n")
                 log(f"{label} {kind} seed {seed}: success={ep.success} steps={ep.steps} failure_step={row['failure_step']}")
@@ -436,6 +437,8 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
     head = 6  # after the title, the command and the rule's description
     lines[head:head] = summary_table(summaries)
     notes = sorted({r.get("note") or "not recorded" for r in rows})
-    lines += ["## What shared the machine", "", *[f"- {n}" for n in notes], ""]
+    machines = sorted({r.get("machine") or "not recorded" for r in rows})
+    lines += ["## What shared the machine", "", *[f"- {n}" for n in notes], "",
+              "## Where the episodes were recorded", "", *[f"- {m}" for m in machines], ""]
     (dest / "README.md").write_text("\n".join(lines))
     return [dest / "README.md", dest / "failure_auroc.png", *written]

@@ -26,10 +26,10 @@ Signals, each per environment of the batch, in the model's normalised space (`SI
 The combination is a logistic regression over the running means and maxima of the signals it
 names (causal: each uses only re-plans up to now), fitted on episodes of training seeds (`fit_combination`);
 its threshold is set so that a given fraction of the training seeds' successful episodes raise
-an alarm: one constant, or (`threshold_by_step`) a curve over the control step that follows how high
-successful episodes score by then (the scores rise along every episode, so a constant set by the
-successes' end scores fires late). The monitor raises `alarm` from the first re-plan whose score
-exceeds it, and logs one line per environment when it does.
+an alarm: one constant, or (`threshold_by_step`, an option the failure report scores beside it) a
+curve over the control step set from how high the successful episodes score by then. The monitor
+raises `alarm` from the first re-plan whose score exceeds it, and logs one line per environment
+when it does.
 """
 
 import json

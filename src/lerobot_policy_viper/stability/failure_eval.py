@@ -36,8 +36,7 @@ from ..tasks.closed_loop import make_env, run_episode
 from ..tasks.constants import EPISODE_STEPS
 from ..tasks.recording import Recording
 from .analysis import load_viper
-from .failure_monitor import (REFERENCE_STRIDE, SIGNALS, SIGNALS_V1, Combination, attach, features, fit_combination,
-                              threshold_by_step)
+from .failure_monitor import REFERENCE_STRIDE, SIGNALS, SIGNALS_V1, Combination, attach, features, fit_combination
 from .reference import Demonstrations
 from .suite import perturbation
 
@@ -282,10 +281,9 @@ def evaluate(rows: list[dict], train_seeds: set[int], target: float = 0.1, grid:
     names = signal_names(rows)
     episodes = [{"signals": np.asarray(r["signals"]), "failed": not r["success"], "plan_steps": r["plan_steps"]}
                 for r in train]
-    combo = fit_combination(episodes, target, signals=names)
-    # the ablation: the same weights with a threshold curve over the step instead of one constant
-    successes = [(np.asarray(e["plan_steps"]), combo.score(features(e["signals"]))) for e in episodes if not e["failed"]]
-    curved = replace(combo, threshold_curve=threshold_by_step(successes, target, combo.threshold_stride))
+    # the monitor's constant threshold, and the ablation: the same weights with a curve over the step
+    curved = fit_combination(episodes, target, signals=names, by_step=True)
+    combo = replace(curved, threshold_curve=None)
     curves = {"combination": {}} | {name: {} for name in names if name != "elapsed"}
     for t in grid:
         running = [r for r in test if r["steps"] > t]

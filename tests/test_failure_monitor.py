@@ -362,3 +362,18 @@ def test_a_pushed_failure_is_never_certain_before_its_push():
     assert certain_step({"failure_step": 0, "perturb_step": 120, "certain_failure_step": 0}) == 120
     assert certain_step({"failure_step": 0, "perturb_step": None, "certain_failure_step": 0}) == 0
     assert certain_step({"failure_step": 300, "perturb_step": 120, "certain_failure_step": 250}) == 250
+
+
+def test_episodes_are_read_plain_or_gzipped_and_recorded_plain(tmp_path):
+    import gzip
+    import json
+
+    from lerobot_policy_viper.stability.failure_eval import read_episodes, record
+
+    rows = [{"task": "T", "seed": s, "success": s % 2 == 0} for s in range(3)]
+    text = "".join(json.dumps(r) + "\n" for r in rows)
+    (tmp_path / "episodes.jsonl").write_text(text)
+    (tmp_path / "episodes.jsonl.gz").write_bytes(gzip.compress(text.encode()))
+    assert read_episodes(tmp_path / "episodes.jsonl") == rows == read_episodes(tmp_path / "episodes.jsonl.gz")
+    with pytest.raises(ValueError, match=r"episodes\.jsonl\.gz: episodes are recorded into a plain \.jsonl"):
+        record("no-checkpoint", "TransferCube-v0", "no-data", [0], ["none"], 120, tmp_path / "episodes.jsonl.gz", "x")

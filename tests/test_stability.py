@@ -218,6 +218,28 @@ def test_perturbations_act_on_the_simulation():
         Perturbation("push", 5, 4).apply(env)
 
 
+def test_drift_moves_the_arm_ever_further_from_its_command():
+    from lerobot_policy_viper.tasks.env import AlohaTaskEnv
+
+    drift = Perturbation.parse("drift:10:right:0.002")
+    assert not drift.apply(None)  # acts through the action only
+    command = np.linspace(-0.1, 0.1, 14)
+    np.testing.assert_array_equal(drift.override(9, command), command)
+    late = drift.override(40, command)
+    np.testing.assert_allclose(late[7:13] - command[7:13], 30 * 0.002)
+    np.testing.assert_array_equal(np.delete(late, np.s_[7:13]), np.delete(command, np.s_[7:13]))
+    assert command[7] == pytest.approx(-0.1 + 0.2 * 7 / 13)  # the caller's action is not changed
+    env = AlohaTaskEnv("TransferCube-v0", obs_type="state")
+    env.reset(seed=3)
+    hold = env.sim.agent_pos.copy()  # commanding the start pose: the right arm drifts away from it, the left stays
+    for t in range(60):
+        env.step(drift.override(t, hold))
+    moved = env.sim.agent_pos - hold
+    assert np.abs(moved[7:13]).mean() > 0.05 and np.abs(moved[:6]).max() < 0.01
+    with pytest.raises(ValueError, match="'left' or 'right'"):
+        Perturbation("drift", 10, 0, (0.001,))
+
+
 @pytest.mark.slow
 def test_out_of_order_and_same_replan_perturbations_are_analysed(trained):
     """Before: the interval ends were sorted but zipped with unsorted starts -> an empty slice and

@@ -40,15 +40,21 @@ from .lyapunov import (
 )
 from .reference import Demonstrations, build_reference
 
-KINDS = ("push", "joints", "gripper")
+KINDS = ("push", "joints", "gripper", "drift")
+SUDDEN_KINDS = KINDS[:3]  # one event at `step`; "drift" grows from it to the episode's end
 GRIPPER_ACTION = {"left": 6, "right": 13}
+ARM_ACTION = {"left": slice(0, 6), "right": slice(7, 13)}  # arm joint targets in the 14-dim action
 
 
 @dataclass
 class Perturbation:
     """`push`: move object `target` (index) by `offset` (x, y, z metres);
     `joints`: add `offset` (6 radians, or one value for all) to arm `target` ("left"/"right");
-    `gripper`: hold gripper `target` open for `duration` steps."""
+    `gripper`: hold gripper `target` open for `duration` steps;
+    `drift`: from `step` on, add `offset` (6 radians per step, or one value for all) times the steps
+    since `step` to the joint targets of arm `target` (an actuator calibration that drifts: the arm
+    settles ever further from where the policy commands it, so failure comes some time after the
+    onset, not at it)."""
 
     kind: str
     step: int
@@ -61,12 +67,12 @@ class Perturbation:
             raise ValueError(f"Unknown perturbation kind {self.kind!r}; valid: {KINDS}.")
         if self.step < 1:
             raise ValueError(f"Perturbation step must be >= 1, got {self.step}.")
-        if self.kind in ("joints", "gripper") and self.target not in ARM_QPOS:
+        if self.kind in ("joints", "gripper", "drift") and self.target not in ARM_QPOS:
             raise ValueError(f"{self.kind} perturbation needs target 'left' or 'right', got {self.target!r}.")
 
     @classmethod
     def parse(cls, text: str) -> "Perturbation":
-        """'push:150:0:0.03,0,0' | 'joints:200:right:0.2' | 'gripper:250:right:30'."""
+        """'push:150:0:0.03,0,0' | 'joints:200:right:0.2' | 'gripper:250:right:30' | 'drift:60:right:0.001'."""
         parts = text.split(":")
         if len(parts) != 4:
             raise ValueError(f"Perturbation must be kind:step:target:value, got {text!r}.")
@@ -77,17 +83,20 @@ class Perturbation:
         return cls(kind, int(step), target, offset=tuple(float(v) for v in value.split(",")))
 
     def apply(self, env: AlohaTaskEnv) -> bool:
-        """Change the simulation (push, joints); True if it did. `gripper` acts through `override`."""
+        """Change the simulation (push, joints); True if it did. `gripper` and `drift` act through `override`."""
         if self.kind == "push":
             env.sim.move_object(int(self.target), self.offset)
         elif self.kind == "joints":
             env.sim.offset_arm(self.target, self.offset)
-        return self.kind != "gripper"
+        return self.kind in ("push", "joints")
 
     def override(self, t: int, action: np.ndarray) -> np.ndarray:
         if self.kind == "gripper" and self.step <= t < self.step + self.duration:
             action = action.copy()
             action[GRIPPER_ACTION[self.target]] = 1.0
+        elif self.kind == "drift" and t >= self.step:
+            action = action.copy()
+            action[ARM_ACTION[self.target]] += (t - self.step) * np.resize(np.asarray(self.offset, dtype=float), 6)
         return action
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from ..tasks.constants import EPISODE_STEPS
 from ..tasks.tasks import get_task
-from .analysis import ALIGNMENTS, KINDS, Perturbation, analyse
+from .analysis import ALIGNMENTS, KINDS, SUDDEN_KINDS, Perturbation, analyse
 from .lyapunov import PAIRINGS
 from .layers import layer_pca_figure
 from .plots import plot_stability
@@ -58,7 +58,7 @@ def parser() -> argparse.ArgumentParser:
     su.add_argument("--early-checkpoint", action="append", default=[], metavar="TASK=PATH",
                     help="control checkpoint per task (e.g. after 50 training steps), for --policies early")
     su.add_argument("--policies", nargs="+", choices=POLICIES, default=["trained", "noise"])
-    su.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS))
+    su.add_argument("--kinds", nargs="+", choices=KINDS, default=list(SUDDEN_KINDS))
     su.add_argument("--seeds", type=int, default=10, help="seeds 100000.. per case")
     su.add_argument("--mu", type=int, nargs="+", default=[1, 5])
     su.add_argument("--step", type=int, default=120, help="step of the perturbation")
@@ -73,7 +73,7 @@ def parser() -> argparse.ArgumentParser:
     mo.add_argument("--checkpoint", required=True)
     mo.add_argument("--task", required=True)
     mo.add_argument("--dataset", required=True)
-    mo.add_argument("--kinds", nargs="+", choices=("none", *KINDS), default=["none", *KINDS])
+    mo.add_argument("--kinds", nargs="+", choices=("none", *KINDS), default=["none", *SUDDEN_KINDS])
     mo.add_argument("--seeds", type=int, default=25, help="seeds 100000.. per kind")
     mo.add_argument("--step", type=int, default=120, help="step of the perturbation")
     mo.add_argument("--steps", type=int, default=EPISODE_STEPS, help="episode length")

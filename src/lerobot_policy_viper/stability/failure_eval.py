@@ -25,6 +25,7 @@ Scores, on held-out episodes only:
   random re-plan with the probability that gives the target).
 """
 
+import gzip
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -130,6 +131,8 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
     (task, label, kind, seed) not yet in `results`; kind "none" is unperturbed. The failed
     episodes of `label_seeds` (all seeds if None) also get `certain_failure_step`, including rows
     recorded before without it (the file is rewritten whole)."""
+    if Path(results).suffix == ".gz":
+        raise ValueError(f"--results {results}: episodes are recorded into a plain .jsonl (gzip it to commit it).")
     done = set()
     if results.is_file():
         done = {(r["task"], r["label"], r["kind"], r["seed"]) for r in map(json.loads, results.read_text().splitlines())}
@@ -160,6 +163,13 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
     finally:
         env.close()
     return results
+
+
+def read_episodes(results: Path) -> list[dict]:
+    """The rows of an episodes file, plain JSONL or gzipped (`.gz`, as committed beside a report)."""
+    results = Path(results)
+    text = gzip.decompress(results.read_bytes()).decode() if results.suffix == ".gz" else results.read_text()
+    return [json.loads(line) for line in text.splitlines()]
 
 
 def reference_file(results: Path, task: str) -> Path:
@@ -369,7 +379,7 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in Path(results).read_text().splitlines()]
+    rows = read_episodes(results)
     dest.mkdir(parents=True, exist_ok=True)
     tasks = sorted({r["task"] for r in rows})
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.6), squeeze=False)

@@ -45,15 +45,21 @@ def held_out_seeds(n: int) -> list[int]:
     return list(range(EVAL_SEED, EVAL_SEED + n))
 
 
+DRIFT_RATE = 0.001  # rad per step: 0.1 rad 100 steps after the onset
+
+
 def perturbation(kind: str, step: int) -> Perturbation:
     """The suite's perturbation of each kind: a 5 cm push of the first object along x, a 0.15 rad
-    offset of every right-arm joint, the right gripper held open for 30 steps."""
+    offset of every right-arm joint, the right gripper held open for 30 steps, a drift of every
+    right-arm joint target by DRIFT_RATE rad per step."""
     if kind == "push":
         return Perturbation("push", step, 0, (0.05, 0.0, 0.0))
     if kind == "joints":
         return Perturbation("joints", step, "right", (0.15,))
     if kind == "gripper":
         return Perturbation("gripper", step, "right", duration=30)
+    if kind == "drift":
+        return Perturbation("drift", step, "right", (DRIFT_RATE,))
     raise ValueError(f"Unknown perturbation kind {kind!r}; valid: {KINDS}.")
 
 

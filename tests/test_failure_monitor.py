@@ -377,3 +377,14 @@ def test_episodes_are_read_plain_or_gzipped_and_recorded_plain(tmp_path):
     assert read_episodes(tmp_path / "episodes.jsonl") == rows == read_episodes(tmp_path / "episodes.jsonl.gz")
     with pytest.raises(ValueError, match=r"episodes\.jsonl\.gz: episodes are recorded into a plain \.jsonl"):
         record("no-checkpoint", "TransferCube-v0", "no-data", [0], ["none"], 120, tmp_path / "episodes.jsonl.gz", "x")
+
+
+def test_a_restart_repairs_a_drift_and_keeps_the_other_perturbations():
+    from lerobot_policy_viper.stability.failure_eval import _hooks, _repaired
+
+    action = np.zeros(14)
+    _, drift = _hooks("drift", 120)
+    assert np.abs(drift(300, action)[7:13]).min() > 0  # the episode's arm drifts on
+    np.testing.assert_array_equal(_repaired("drift", drift)(300, action), action)  # the restart's does not
+    _, hold = _hooks("gripper", 120)
+    assert _repaired("gripper", hold)(130, action)[13] == 1.0  # a gripper held open stays open after a restart

@@ -73,12 +73,14 @@ GOAL_AUROC, GOAL_LEAD = 0.85, 50  # the goal: AUROC from step WARNABLE_AFTER on,
 
 
 def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, failure_at: int, perturb=None,
-                         override=None, every: int = RESTART_EVERY, perturb_at: int = 0) -> dict:
+                         override=None, every: int = RESTART_EVERY, perturb_at: int = 0, restart_override=None) -> dict:
     """When a failed episode could no longer succeed: restarts of the policy (its histories
-    cleared, the simulation as it was at that step, perturbations as in the episode) on the grid
-    of steps `failure_at` + k * `every` (see `search_certain_step`). The episode is replayed to get
-    the simulation states; `replayed` says whether the replay failed at the same step (the policy
-    and the simulation are deterministic, so it should)."""
+    cleared, the simulation as it was at that step, perturbations as in the episode unless
+    `restart_override` replaces `override` after the restart) on the grid of steps `failure_at` +
+    k * `every` (see `search_certain_step`). The episode is replayed to get the simulation states;
+    `replayed` says whether the replay failed at the same step (the policy and the simulation are
+    deterministic, so it should)."""
+    restart_override = override if restart_override is None else restart_override
     start = max(failure_at, perturb_at)  # a reward that stalled before the perturbation: search from it
     points = [*range(start % every, max_steps, every)]
     states = {}
@@ -96,7 +98,7 @@ def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, fail
         if t == 0 or t not in states:  # step 0 is the episode itself; no state: the replay ended before t
             return False
         restarts += 1
-        return run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=override,
+        return run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=restart_override,
                            start=(t, states[t])).success
 
     certain = search_certain_step(start, max_steps, every, rescues, floor=perturb_at)
@@ -198,12 +200,20 @@ def _label_certain_failures(policy, pre, post, env, task, label, perturb_step, r
         perturb, override = _hooks(r["kind"], perturb_step)
         r.update(certain_failure_step(policy, pre, post, env, r["seed"], r.get("max_steps", EPISODE_STEPS),
                                       r["failure_step"], perturb=perturb, override=override,
+                                      restart_override=_repaired(r["kind"], override),
                                       perturb_at=_label_floor(r)))
         log(f"{label} {r['kind']} seed {r['seed']}: failure certain at step {r['certain_failure_step']} "
             f"(failure step {r['failure_step']}, {r['restarts']} restarts, replayed: {r['replayed']})")
         tmp = results.with_suffix(".tmp")  # rewritten whole after each label: a crash loses nothing recorded
         tmp.write_text("".join(json.dumps(row) + "\n" for row in rows))
         tmp.replace(results)
+
+
+def _repaired(kind: str, override):
+    """The action hook after a restart: a drift is repaired there (the operator it warned
+    recalibrates the arm), so its failure is certain only once even the repaired robot cannot
+    finish; the other kinds are over by then or continue as in the episode."""
+    return (lambda t, a: a) if kind == "drift" else override
 
 
 def _label_floor(row: dict) -> int:

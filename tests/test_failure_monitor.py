@@ -364,17 +364,24 @@ def test_a_pushed_failure_is_never_certain_before_its_push():
     assert certain_step({"failure_step": 300, "perturb_step": 120, "certain_failure_step": 250}) == 250
 
 
-def test_episodes_are_read_plain_or_gzipped_and_recorded_plain(tmp_path):
+def test_a_report_is_rebuilt_from_the_gzipped_episodes_and_reference_committed_beside_it(tmp_path):
     import gzip
     import json
 
-    from lerobot_policy_viper.stability.failure_eval import read_episodes, record
+    from lerobot_policy_viper.stability.failure_eval import read_episodes, record, write_report
 
-    rows = [{"task": "T", "seed": s, "success": s % 2 == 0} for s in range(3)]
+    rows = synthetic_rows(np.random.default_rng(0), range(40))
     text = "".join(json.dumps(r) + "\n" for r in rows)
     (tmp_path / "episodes.jsonl").write_text(text)
     (tmp_path / "episodes.jsonl.gz").write_bytes(gzip.compress(text.encode()))
     assert read_episodes(tmp_path / "episodes.jsonl") == rows == read_episodes(tmp_path / "episodes.jsonl.gz")
+    with pytest.raises(FileNotFoundError, match="reference_T.json: the progress_lag reference of T"):
+        write_report(tmp_path / "episodes.jsonl.gz", tmp_path / "report", command="c", machine="m")
+    reference = {"stride": 2, "states": [[0.0] * S, [1.0] * S]}
+    (tmp_path / "reference_T.json.gz").write_bytes(gzip.compress(json.dumps(reference).encode()))
+    write_report(tmp_path / "episodes.jsonl.gz", tmp_path / "report", command="c", machine="m")
+    assert "| T | 20 (" in (tmp_path / "report" / "README.md").read_text()
+    assert Combination.load(tmp_path / "report" / "failure_monitor_T.json").reference == reference["states"]
     with pytest.raises(ValueError, match=r"episodes\.jsonl\.gz: episodes are recorded into a plain \.jsonl"):
         record("no-checkpoint", "TransferCube-v0", "no-data", [0], ["none"], 120, tmp_path / "episodes.jsonl.gz", "x")
 

@@ -179,6 +179,17 @@ def reference_file(results: Path, task: str) -> Path:
     return Path(results).parent / f"reference_{task}.json"
 
 
+def read_reference(results: Path, task: str) -> dict:
+    """`reference_file`'s content, or its gzipped copy's (`.json.gz`, as committed beside a report)."""
+    path = reference_file(results, task)
+    packed = path.with_name(path.name + ".gz")
+    if path.is_file():
+        return json.loads(path.read_text())
+    if packed.is_file():
+        return json.loads(gzip.decompress(packed.read_bytes()))
+    raise FileNotFoundError(f"{path}: the progress_lag reference of {task}'s episodes is missing.")
+
+
 def signal_names(rows: list[dict]) -> tuple[str, ...]:
     """The signals the rows hold (rows recorded before `progress_lag` name none); one set for all."""
     names = {tuple(r.get("signal_names", SIGNALS_V1)) for r in rows}
@@ -408,11 +419,9 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
         except ValueError as err:
             lines += [f"## {task}", "", f"Not scored: {err}", ""]
             continue
-        combo, reference = result["combination"], reference_file(results, task)
+        combo = result["combination"]
         if "progress_lag" in combo.signals:  # the monitor that loads it follows the same demonstrations
-            if not reference.is_file():
-                raise FileNotFoundError(f"{reference}: the progress_lag reference of {task}'s episodes is missing.")
-            ref = json.loads(reference.read_text())
+            ref = read_reference(results, task)
             combo.reference, combo.reference_stride = ref["states"], ref["stride"]
         summaries.append(task_summary(task, result))
         combo.save(dest / f"failure_monitor_{task}.json")

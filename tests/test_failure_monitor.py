@@ -241,7 +241,9 @@ def test_failure_becomes_certain_after_the_last_restart_that_still_succeeds():
     rescues, tried = restarts_succeed_until(10_000)  # every restart succeeds: the step limit
     assert search_certain_step(450, 600, 50, rescues) == 600 and tried == [450, 500, 550]
     rescues, tried = restarts_succeed_until(-1)  # pushed at step 120: certain from the push, not before it
-    assert search_certain_step(170, 600, 50, rescues, floor=120) == 120 and tried == [170]
+    assert search_certain_step(170, 600, 50, rescues, floor=120) == 120 and tried == [170, 120]
+    rescues, tried = restarts_succeed_until(150)  # a drift from step 120: the restart at its onset still succeeds
+    assert search_certain_step(170, 600, 50, rescues, floor=120) == 170 and tried == [170, 120]
     rescues, tried = restarts_succeed_until(560)  # the last rise at the final step: nothing left to restart there
     assert search_certain_step(600, 600, 50, rescues) == 600 and tried == [550]
 

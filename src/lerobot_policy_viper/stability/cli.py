@@ -86,7 +86,7 @@ def parser() -> argparse.ArgumentParser:
     fa.add_argument("--dataset", action="append", default=[], help="TASK=PATH (the recording of that task's data)")
     fa.add_argument("--kinds", nargs="+", choices=("none", *KINDS), default=["none", "push"])
     fa.add_argument("--seeds", type=int, default=40, help="seeds 100000.. per checkpoint and kind (half fit, half score)")
-    fa.add_argument("--step", type=int, default=120, help="step of the perturbation")
+    fa.add_argument("--step", type=int, default=120, help="step of the perturbation (a drift's onset)")
     fa.add_argument("--steps", type=int, default=EPISODE_STEPS, help="episode length")
     fa.add_argument("--false-alarms", type=float, default=0.1, help="target false-alarm rate on the training seeds")
     fa.add_argument("--results", type=Path, default=Path("outputs/failure_monitor/episodes.jsonl"))

@@ -82,7 +82,7 @@ def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, fail
     deterministic, so it should)."""
     restart_override = override if restart_override is None else restart_override
     start = max(failure_at, perturb_at)  # a reward that stalled before the perturbation: search from it
-    points = [*range(start % every, max_steps, every)]
+    points = {*range(start % every, max_steps, every), perturb_at}
     states = {}
 
     def snapshot(t, e):
@@ -115,7 +115,9 @@ def search_certain_step(failure_at: int, max_steps: int, every: int, rescues, fl
     failing restart is taken to mean that later ones fail too, a succeeding one that earlier ones
     succeed (not checked). `rescues(t)`: whether the restart at step t succeeds. `floor`: no
     earlier label (a perturbation's step: before it nothing had gone wrong yet, and a restart
-    before it meets the same perturbation)."""
+    before it meets the same perturbation); a walk back that reaches it restarts there too, and
+    labels it only if that restart fails (a drift's failure is not certain at its onset just
+    because no grid step lies between)."""
     if failure_at < max_steps and rescues(failure_at):
         return next((t for t in range(failure_at + every, max_steps, every) if not rescues(t)), max_steps)
     certain = min(failure_at, max_steps)
@@ -123,7 +125,9 @@ def search_certain_step(failure_at: int, max_steps: int, every: int, rescues, fl
         if rescues(t):
             return certain
         certain = t
-    return min(floor, certain)
+    if floor <= 0 or floor >= certain:
+        return min(max(floor, 0), certain)
+    return certain if rescues(floor) else floor
 
 
 def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], perturb_step: int, results: Path,

@@ -45,7 +45,7 @@ def held_out_seeds(n: int) -> list[int]:
     return list(range(EVAL_SEED, EVAL_SEED + n))
 
 
-DRIFT_RATE = 0.001  # rad per step: 0.1 rad 100 steps after the onset
+DRIFT_RATE = 0.0004  # rad per step (0.04 rad 100 steps after the onset)
 
 
 def perturbation(kind: str, step: int) -> Perturbation:

@@ -388,12 +388,13 @@ def test_a_report_is_rebuilt_from_the_gzipped_episodes_and_reference_committed_b
         record("no-checkpoint", "TransferCube-v0", "no-data", [0], ["none"], 120, tmp_path / "episodes.jsonl.gz", "x")
 
 
-def test_a_restart_repairs_a_drift_and_keeps_the_other_perturbations():
-    from lerobot_policy_viper.stability.failure_eval import _hooks, _repaired
+def test_a_drift_is_labelled_by_repairs_and_the_other_perturbations_by_restarts():
+    from lerobot_policy_viper.stability.failure_eval import _hooks, _repair
 
     action = np.zeros(14)
     _, drift = _hooks("drift", 120)
+    repaired_at_200 = _repair("drift", 120)(200)
+    np.testing.assert_array_equal(repaired_at_200(199, action), drift(199, action))  # the episode until the repair
     assert np.abs(drift(300, action)[7:13]).min() > 0  # the episode's arm drifts on
-    np.testing.assert_array_equal(_repaired("drift", drift)(300, action), action)  # the restart's does not
-    _, hold = _hooks("gripper", 120)
-    assert _repaired("gripper", hold)(130, action)[13] == 1.0  # a gripper held open stays open after a restart
+    np.testing.assert_array_equal(repaired_at_200(300, action), action)  # the repaired one does not
+    assert _repair("push", 120) is None and _repair("gripper", 120) is None

@@ -68,20 +68,25 @@ def split_seeds(seeds, train_fraction: float = 0.5) -> tuple[list[int], list[int
 
 
 RESTART_EVERY = 50  # steps between the restarts that label when a failure became certain
+REPAIR_EVERY = 25  # steps between the repairs that label a drift's failure (each a whole episode)
 WARNABLE_AFTER = 50  # the goal's lead: a failure certain before this step cannot be warned of that early
 GOAL_AUROC, GOAL_LEAD = 0.85, 50  # the goal: AUROC from step WARNABLE_AFTER on, median lead at the target rate
 
 
 def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, failure_at: int, perturb=None,
-                         override=None, every: int = RESTART_EVERY, perturb_at: int = 0, restart_override=None) -> dict:
-    """When a failed episode could no longer succeed: restarts of the policy (its histories
-    cleared, the simulation as it was at that step, perturbations as in the episode unless
-    `restart_override` replaces `override` after the restart) on the grid of steps `failure_at` +
-    k * `every` (see `search_certain_step`). The episode is replayed to get the simulation states;
-    `replayed` says whether the replay failed at the same step (the policy and the simulation are
-    deterministic, so it should)."""
-    restart_override = override if restart_override is None else restart_override
+                         override=None, every: int = RESTART_EVERY, perturb_at: int = 0, repair=None) -> dict:
+    """When a failed episode could no longer succeed, searched on the grid of steps `failure_at` +
+    k * `every` (see `search_certain_step`). Without `repair`: restarts of the policy (its
+    histories cleared, the simulation as it was at that step, perturbations as in the episode);
+    the episode is replayed to get the simulation states, and `replayed` says whether the replay
+    failed at the same step (the policy and the simulation are deterministic, so it should).
+    With `repair` (t -> the action hook of the episode with its fault removed at step t): the whole
+    episode run again, repaired at t, the policy never restarted (a restart mid-episode can fail by
+    itself: the policy never saw histories padded there); `every` is then `REPAIR_EVERY`."""
     start = max(failure_at, perturb_at)  # a reward that stalled before the perturbation: search from it
+    if repair is not None:
+        return _repair_search(policy, pre, post, env, seed, max_steps, failure_at, start, perturb, override,
+                              perturb_at, repair)
     points = {*range(start % every, max_steps, every), perturb_at}
     states = {}
 
@@ -98,12 +103,27 @@ def certain_failure_step(policy, pre, post, env, seed: int, max_steps: int, fail
         if t == 0 or t not in states:  # step 0 is the episode itself; no state: the replay ended before t
             return False
         restarts += 1
-        return run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=restart_override,
+        return run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=override,
                            start=(t, states[t])).success
 
     certain = search_certain_step(start, max_steps, every, rescues, floor=perturb_at)
     replayed = not replay.success and failure_step(replay.rewards, False) == failure_at
-    return {"certain_failure_step": certain, "restarts": restarts, "replayed": replayed}
+    return {"certain_failure_step": certain, "restarts": restarts, "replayed": replayed, "label_method": "restart"}
+
+
+def _repair_search(policy, pre, post, env, seed, max_steps, failure_at, start, perturb, override, perturb_at,
+                   repair) -> dict:
+    replay = run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=override)
+    runs = 0
+
+    def rescues(t: int) -> bool:
+        nonlocal runs
+        runs += 1
+        return run_episode(policy, pre, post, env, seed, max_steps, perturb=perturb, override=repair(t)).success
+
+    certain = search_certain_step(start, max_steps, REPAIR_EVERY, rescues, floor=perturb_at)
+    replayed = not replay.success and failure_step(replay.rewards, False) == failure_at
+    return {"certain_failure_step": certain, "restarts": runs, "replayed": replayed, "label_method": "repair"}
 
 
 def search_certain_step(failure_at: int, max_steps: int, every: int, rescues, floor: int = 0) -> int:
@@ -215,7 +235,7 @@ def _label_certain_failures(policy, pre, post, env, task, label, perturb_step, r
         perturb, override = _hooks(r["kind"], perturb_step)
         r.update(certain_failure_step(policy, pre, post, env, r["seed"], r.get("max_steps", EPISODE_STEPS),
                                       r["failure_step"], perturb=perturb, override=override,
-                                      restart_override=_repaired(r["kind"], override),
+                                      repair=_repair(r["kind"], perturb_step),
                                       perturb_at=_label_floor(r)))
         log(f"{label} {r['kind']} seed {r['seed']}: failure certain at step {r['certain_failure_step']} "
             f"(failure step {r['failure_step']}, {r['restarts']} restarts, replayed: {r['replayed']})")
@@ -224,11 +244,13 @@ def _label_certain_failures(policy, pre, post, env, task, label, perturb_step, r
         tmp.replace(results)
 
 
-def _repaired(kind: str, override):
-    """The action hook after a restart: a drift is repaired there (the operator it warned
-    recalibrates the arm), so its failure is certain only once even the repaired robot cannot
-    finish; the other kinds are over by then or continue as in the episode."""
-    return (lambda t, a: a) if kind == "drift" else override
+def _repair(kind: str, perturb_step: int):
+    """A drift's labels come from repairs, not restarts: t -> the action hook of the episode whose
+    drift the operator it warned removed at step t (None for the other kinds: restarts)."""
+    if kind != "drift":
+        return None
+    drift = perturbation(kind, perturb_step)
+    return lambda t: (lambda s, a: drift.override(s, a) if s < t else a)
 
 
 def _label_floor(row: dict) -> int:

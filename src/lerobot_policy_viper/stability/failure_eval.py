@@ -465,7 +465,9 @@ def write_report(results: Path, dest: Path, train_fraction: float = 0.5, target:
         labelled = [r for r in task_rows if r["seed"] not in train and "certain_failure_step" in r]
         if labelled:
             gaps = [certain_step(r) - r["failure_step"] for r in labelled]
-            lines += ["", f"Failure certain (restart labels, every {RESTART_EVERY} steps) for {len(labelled)} held-out "
+            how = {"restart": f"restart labels every {RESTART_EVERY} steps", "repair": f"repair labels every {REPAIR_EVERY} steps"}
+            methods = sorted({r.get("label_method", "restart") for r in labelled})
+            lines += ["", f"Failure certain ({', '.join(how[m] for m in methods)}) for {len(labelled)} held-out "
                       f"failures: {sum(g > 0 for g in gaps)} recoverable past their failure step, "
                       f"{sum(g < 0 for g in gaps)} certain before it, median {float(np.median(gaps))} steps "
                       f"after it; replays that reproduced the episode: "

@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     ready = {task: pair for task, pair in found.items() if pair is not None}
     if not ready:
         return 2
-    from lerobot_policy_viper.stability.suite import KINDS, POLICIES, cases, finished, held_out_seeds, unperturbed_episodes
+    from lerobot_policy_viper.stability.analysis import SUDDEN_KINDS  # the suite's default kinds
+    from lerobot_policy_viper.stability.suite import POLICIES, cases, finished, held_out_seeds, unperturbed_episodes
 
     suite = [BIN / "viper-stability", "suite", "--policies", *POLICIES, "--seeds", str(args.seeds),
              "--mu", *map(str, args.mu), "--results", args.suite_results, "--dest", args.suite_results.parent,
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     for task, (ckpt, data) in ready.items():
         early = early_checkpoint(task, data, lr, args.dry_run)
         suite += ["--checkpoint", f"{task}={ckpt}", "--dataset", f"{task}={data}", "--early-checkpoint", f"{task}={early}"]
-    todo = [c for c in cases(list(ready), list(KINDS), held_out_seeds(args.seeds), args.mu, list(POLICIES))
+    todo = [c for c in cases(list(ready), list(SUDDEN_KINDS), held_out_seeds(args.seeds), args.mu, list(POLICIES))
             if c.key not in finished(args.suite_results)]
     print(f"suite: {len(todo)} cases to run ({len(todo) + len(unperturbed_episodes(todo))} episodes with the "
           "unperturbed ones) "

@@ -561,3 +561,23 @@ def test_closed_loop_reports_the_failure_monitors_first_alarm(trained, tmp_path)
     env.close()
     assert sorted(seen[1]) == [3, 4, 5] and again.steps == 6 and len(again.rewards) == 3
     assert torch.equal(seen[1][3], seen[0][3])
+
+
+@pytest.mark.slow
+def test_drift_rates_and_restart_calibration_record_each_episode(trained, tmp_path):
+    """benchmarks/drift_rates.py and benchmarks/restart_calibration.py on a real (tiny) checkpoint:
+    one row per episode, with what each claims."""
+    ckpt, data = trained
+    rates, restarts = tmp_path / "rates.jsonl", tmp_path / "restarts.jsonl"
+    out = run([BIN / "python", "benchmarks/drift_rates.py", "--checkpoint", ckpt, "--dataset", data,
+               "--rates", "0", "0.01", "--seeds", "2", "--onset", "5", "--steps", "15", "--out", rates]).stdout
+    rows = [json.loads(line) for line in rates.read_text().splitlines()]
+    assert [(r["rate"], r["seed"]) for r in rows] == [(0.0, 0), (0.0, 1), (0.01, 0), (0.01, 1)]
+    assert all(r["steps"] <= 15 and r["success"] == (r["failure_step"] is None) and r["machine"] for r in rows)
+    assert "rate 0.01 rad/step: " in out
+    out = run([BIN / "python", "benchmarks/restart_calibration.py", "--checkpoint", ckpt, "--dataset", data,
+               "--steps-at", "5", "10", "--seeds", "2", "--steps", "15", "--out", restarts]).stdout
+    rows = [json.loads(line) for line in restarts.read_text().splitlines()]
+    assert [r["seed"] for r in rows] == [100015, 100016]
+    assert all(set(r["restart_success"]) <= {"5", "10"} and r["steps"] <= 15 for r in rows)
+    assert "restart at step 5: " in out

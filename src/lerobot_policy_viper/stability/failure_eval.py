@@ -11,7 +11,9 @@ Certain failure step (`certain_failure_step`, on the scored seeds' failures): a 
 certain failure if restarting the policy there (histories cleared, the simulation as it was)
 still succeeds, and a failure may be certain before the reward's last rise. Restarts on a grid of
 `RESTART_EVERY` steps through the failure step find the first step after the last restart that
-still succeeds; the lead against it is reported beside the lead against the failure step.
+still succeeds; the lead against it is reported beside the lead against the failure step. A
+drift's failures are labelled by repairs instead (the episode run again with the drift removed at
+step t, every `REPAIR_EVERY` steps): a restart can fail by itself mid-episode.
 
 Scores, on held-out episodes only:
 - AUROC at step t of "this episode will fail", among the episodes still running at t, for the
@@ -238,7 +240,7 @@ def _label_certain_failures(policy, pre, post, env, task, label, perturb_step, r
                                       repair=_repair(r["kind"], perturb_step),
                                       perturb_at=_label_floor(r)))
         log(f"{label} {r['kind']} seed {r['seed']}: failure certain at step {r['certain_failure_step']} "
-            f"(failure step {r['failure_step']}, {r['restarts']} restarts, replayed: {r['replayed']})")
+            f"(failure step {r['failure_step']}, {r['restarts']} {r['label_method']}s, replayed: {r['replayed']})")
         tmp = results.with_suffix(".tmp")  # rewritten whole after each label: a crash loses nothing recorded
         tmp.write_text("".join(json.dumps(row) + "\n" for row in rows))
         tmp.replace(results)

@@ -489,11 +489,11 @@ def test_failure_cli_records_signals_and_failure_steps_and_reports(trained, tmp_
     ckpt, data = trained
     results, dest = tmp_path / "episodes.jsonl", tmp_path / "failure"
     run([BIN / "viper-stability", "failure", "--checkpoint", f"TransferCube-v0:tiny={ckpt}",
-         "--dataset", f"TransferCube-v0={data}", "--kinds", "none", "push", "--seeds", "2", "--step", "10",
+         "--dataset", f"TransferCube-v0={data}", "--kinds", "none", "push", "drift", "--seeds", "2", "--step", "10",
          "--steps", "30", "--results", results, "--dest", dest])
     rows = [json.loads(line) for line in results.read_text().splitlines()]
     assert [(r["label"], r["kind"], r["seed"]) for r in rows] == [
-        ("tiny", k, s) for k in ("none", "push") for s in (100000, 100001)]
+        ("tiny", k, s) for k in ("none", "push", "drift") for s in (100000, 100001)]
     for r in rows:
         assert len(r["signals"]) == len(r["plan_steps"]) == 30 and r["signal_names"] == list(SIGNALS)
         assert len(r["signals"][0]) == len(SIGNALS) and all(np.isfinite(s).all() for s in r["signals"])
@@ -501,13 +501,14 @@ def test_failure_cli_records_signals_and_failure_steps_and_reports(trained, tmp_
     reference = json.loads((tmp_path / "reference_TransferCube-v0.json").read_text())  # what progress_lag followed
     assert reference["stride"] == 2 and 1 <= len(reference["states"]) <= 20
     # Restart labels on the scored (second) half of the seeds only: a 3-step model cannot succeed
-    # from any restart, so failure was certain from the start (from the push, for pushed episodes),
-    # and the replays reproduce it.
+    # from any restart, so failure was certain from the start (from the push or the drift's onset, for
+    # perturbed episodes; a drift's by repairs, which cannot rescue it either), and the replays reproduce it.
     for r in rows:
         if r["seed"] == 100001:
             floor = r["perturb_step"] or 0  # the push, also where the reward stalled before it
             start = max(r["failure_step"], floor)  # the first restart: the failure step or the push
             assert r["certain_failure_step"] == floor and r["restarts"] == int(start > 0) and r["replayed"], r
+            assert r["label_method"] == ("repair" if r["kind"] == "drift" else "restart")
         else:
             assert "certain_failure_step" not in r
     text = (dest / "README.md").read_text()

@@ -15,10 +15,9 @@ import json
 from pathlib import Path
 
 from lerobot_policy_viper.bench.machine import machine
-from lerobot_policy_viper.stability.analysis import Perturbation, load_viper
+from lerobot_policy_viper.stability.analysis import Perturbation, dataset_env, load_viper
 from lerobot_policy_viper.stability.failure_eval import failure_step
-from lerobot_policy_viper.tasks.closed_loop import make_env, run_episode
-from lerobot_policy_viper.tasks.recording import Recording
+from lerobot_policy_viper.tasks.closed_loop import run_episode
 
 
 def main() -> None:
@@ -35,7 +34,7 @@ def main() -> None:
     ap.add_argument("--note", default="nothing else running")
     args = ap.parse_args()
     policy, pre, post = load_viper(args.checkpoint)
-    env = make_env(args.task, policy.config.input_features, Recording.read(args.dataset))
+    env = dataset_env(args.task, policy, args.dataset)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     try:
         for rate in args.rates:

@@ -13,10 +13,9 @@ import json
 from pathlib import Path
 
 from lerobot_policy_viper.bench.machine import machine
-from lerobot_policy_viper.stability.analysis import load_viper
+from lerobot_policy_viper.stability.analysis import dataset_env, load_viper
 from lerobot_policy_viper.stability.suite import held_out_seeds
-from lerobot_policy_viper.tasks.closed_loop import make_env, run_episode
-from lerobot_policy_viper.tasks.recording import Recording
+from lerobot_policy_viper.tasks.closed_loop import run_episode
 
 
 def main() -> None:
@@ -32,7 +31,7 @@ def main() -> None:
     ap.add_argument("--note", default="nothing else running")
     args = ap.parse_args()
     policy, pre, post = load_viper(args.checkpoint)
-    env = make_env(args.task, policy.config.input_features, Recording.read(args.dataset))
+    env = dataset_env(args.task, policy, args.dataset)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tally = {t: [] for t in args.steps_at}
     try:

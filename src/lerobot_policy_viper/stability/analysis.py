@@ -123,6 +123,11 @@ def load_viper(checkpoint: str | Path) -> tuple[ViperPolicy, object, object]:
     return policy, pre, post
 
 
+def dataset_env(task: str, policy: ViperPolicy, dataset) -> AlohaTaskEnv:
+    """The closed-loop env of `task` for `policy`, rendering as the recording at `dataset` did."""
+    return make_env(task, policy.config.input_features, Recording.read(dataset))
+
+
 def _normaliser(pre) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     step = next(s for s in pre.steps if isinstance(s, NormalizerProcessorStep))
     stats = step.stats
@@ -238,7 +243,7 @@ def analyse(checkpoint: str | Path, task: str, dataset: str | Path, perturbation
         policy.config.n_action_steps = mu
         policy.reset()
     mu = policy.config.n_action_steps
-    env = make_env(task, policy.config.input_features, Recording.read(dataset))
+    env = dataset_env(task, policy, dataset)
     _, reset_info = env.reset(seed=seed)
     reference = build_reference(Demonstrations.load(dataset), reset_info["object_qpos"], k=neighbours)
     stats = _normaliser(pre)

@@ -35,10 +35,9 @@ from pathlib import Path
 import numpy as np
 
 from ..bench.machine import machine
-from ..tasks.closed_loop import make_env, run_episode
+from ..tasks.closed_loop import run_episode
 from ..tasks.constants import EPISODE_STEPS
-from ..tasks.recording import Recording
-from .analysis import load_viper
+from .analysis import dataset_env, load_viper
 from .failure_monitor import REFERENCE_STRIDE, SIGNALS, SIGNALS_V1, Combination, attach, features, fit_combination
 from .reference import Demonstrations
 from .suite import perturbation
@@ -166,7 +165,7 @@ def record(checkpoint, task: str, dataset, seeds: list[int], kinds: list[str], p
         done = {(r["task"], r["label"], r["kind"], r["seed"]) for r in map(json.loads, results.read_text().splitlines())}
     policy, pre, post = load_viper(checkpoint)
     monitor = attach(policy, pre, None, demonstrations=Demonstrations.load(dataset).states, episode_steps=max_steps)
-    env = make_env(task, policy.config.input_features, Recording.read(dataset))
+    env = dataset_env(task, policy, dataset)
     results.parent.mkdir(parents=True, exist_ok=True)
     reference = reference_file(results, task)  # what a combination fitted on these rows carries for progress_lag
     if not reference.is_file():

@@ -27,10 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..tasks.closed_loop import make_env, run_episode
+from ..tasks.closed_loop import run_episode
 from ..tasks.constants import EPISODE_STEPS
-from ..tasks.recording import Recording
-from .analysis import load_viper
+from .analysis import dataset_env, load_viper
 from .monitor import StabilityMonitor
 from .suite import perturbation, shared_machine
 
@@ -51,7 +50,7 @@ def record_episodes(checkpoint, task: str, dataset, seeds: list[int], kinds: lis
     policy, pre, post = load_viper(checkpoint)
     monitor = StabilityMonitor(policy.config, patience=1)
     policy.monitor = monitor
-    env = make_env(task, policy.config.input_features, Recording.read(dataset))
+    env = dataset_env(task, policy, dataset)
     results.parent.mkdir(parents=True, exist_ok=True)
     try:
         for kind in kinds:

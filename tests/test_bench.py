@@ -18,6 +18,7 @@ from lerobot_policy_viper.bench.runner import (Training, best_lrs, checkpoint_cu
                                                measured_eval_min, read_jsonl, record, run_cell, script_version,
                                                stage_counts)
 from lerobot_policy_viper.bench.stats import overlap, wilson
+from lerobot_policy_viper.demos.scripted import SCRIPT_VERSIONS
 from lerobot_policy_viper.tasks.recording import RECORDING_INFO
 
 
@@ -85,6 +86,20 @@ def test_grids_cover_the_issue_and_share_cells_once():
     assert pooled[0].train_flags()[:2] == [*POLICIES["viper"].flags["camera"], "--policy.image_token_pool=2"]
     with pytest.raises(ValueError, match="Unknown grid 'nope'"):
         grid("nope")
+
+
+def test_the_longer_grid_evaluates_one_viper_model_per_seed_at_three_marks_and_two_seeds_on_stack():
+    longer = grid("longer")
+    assert all(c.budget == 120 and c.marks == (20, 60, 120) for c in longer) and set(longer) <= set(grid("all"))
+    assert {(c.task, c.seed) for c in longer} == {("StackCube-v0", 0), ("StackCube-v0", 1), ("CubeStorage-v0", 0),
+                                                  ("Insertion-v0", 0)}
+    cells = {c.key: c for c in longer}
+    mu5 = cells["StackCube-v0/state/viper-mu5/seed1/120min"]
+    assert mu5.train_key == "StackCube-v0/state/viper/seed1/120min" and mu5.estimated_min() < 10
+    assert {c.policy for c in longer} == {"viper", "viper-mu5", "viper-chunked", "act"}
+    act = Training(Path("unused"), cells["CubeStorage-v0/state/act/seed0/120min"])
+    assert act.total_steps * POLICIES["act"].s_per_step["state"] >= 1.5 * 120 * 60  # the budget ends it
+    assert "--seed=1001" in mu5.train_flags()  # the second training seed
 
 
 def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path, capsys):
@@ -194,6 +209,44 @@ def test_report_from_the_results_file_alone(tmp_path):
     assert f"| {len(rows)}: TransferCube-v0/state/viper/seed0, " in report and "| not recorded | not recorded | test |" in report
     png = (tmp_path / "out" / "curve_TransferCube-v0_state.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _longer(task, policy, pcts, mode="default", seed=0, cpu="CPU A [1/1] avx2"):
+    row = _row(task, policy, 0, mode=mode, seed=seed, cpu=cpu)
+    row["evals"] = [{**row["evals"][1], "mark_min": m, "train_min": m + 0.4, "step": 50 * m, "successes": round(p / 2),
+                     "success_pct": p, "wilson95_pct": wilson(round(p / 2), 50)} for m, p in zip((20, 60, 120), pcts)]
+    row.update(cell=Cell(task, policy, "state", seed, budget_min=120).key, budget_min=120)
+    return row
+
+
+def test_report_puts_the_longer_budget_in_its_own_section(tmp_path):
+    """120-minute cells stay out of Table I (its columns are the track's 20 minutes) and get a section
+    of their own: every mode at each mark, Viper's best mode against ACT's best at each mark, a plot."""
+    rows = [_row("StackCube-v0", "viper", 22), _row("StackCube-v0", "act", 0, mode="chunk"),
+            _longer("StackCube-v0", "viper", (20, 50, 70)), _longer("StackCube-v0", "viper-mu5", (80, 90, 96), "mu5"),
+            _longer("StackCube-v0", "act", (0, 30, 96), "chunk"), _longer("StackCube-v0", "act", (0, 60, 70), "ensemble"),
+            _longer("StackCube-v0", "viper", (10, 20, 30), seed=1, cpu="CPU B [2/2] avx512f"),
+            _longer("StackCube-v0", "act", (0, 94, 100), "chunk", seed=1)]
+    for r in rows:
+        r["script_version"] = SCRIPT_VERSIONS["StackCube-v0"]
+    results = tmp_path / "results.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    report = write_report(results, tmp_path / "out").read_text()
+    table1 = report.split("## Table I layout, state track")[1].split("\n## ")[0]
+    assert "| viper (default) | 22% [13, 35] | " in table1 and "70%" not in table1 and "96%" not in table1
+    longer = report.split("## Longer budget, state track")[1].split("\n## ")[0]
+    assert "Cells trained for 120 minutes" in longer and "| task | seed | policy (mode) | CPU | 20 min | 60 min | 120 min |" in longer
+    assert ("| StackCube-v0 | 0 | viper-mu5 (mu5) | CPU A [1/1] avx2 | 80% [67, 89] (20.4 min, step 1000) | "
+            "90% [79, 96] (60.4 min, step 3000) | 96% [86, 99] (120.4 min, step 6000) |") in longer
+    assert ("- StackCube-v0, seed 0, 20 min: Viper's best mode (viper-mu5, mu5) 80% vs ACT's best (chunk) 0%: "
+            "Viper better.") in longer
+    assert ("- StackCube-v0, seed 0, 60 min: Viper's best mode (viper-mu5, mu5) 90% vs ACT's best (ensemble) 60%: "
+            "Viper better.") in longer
+    assert "seed 0, 120 min: Viper's best mode (viper-mu5, mu5) 96% vs ACT's best (chunk) 96%: no measurable" in longer
+    assert ("- StackCube-v0, seed 1, 120 min: Viper's best mode (viper, default) 30% vs ACT's best (chunk) 100%: "
+            "Viper worse (different CPUs: CPU B [2/2] avx512f / CPU A [1/1] avx2).") in longer
+    assert (tmp_path / "out" / "longer_StackCube-v0.png").read_bytes()[:4] == b"\x89PNG"
+    assert "![longer_StackCube-v0](longer_StackCube-v0.png)" in longer
 
 
 def test_a_comparison_says_when_its_cells_trained_on_different_cpus(tmp_path):

@@ -8,7 +8,7 @@
     viper-bench probe --note "..."                                  # how fast the machine is today
     viper-bench report --out outputs/bench --dest benchmarks/results/bench
 
-Grids: lr-search, state, camera, ablations, attribution, replanning, camera-ablations, all (see `bench/grid.py`).
+Grids: lr-search, state, camera, ablations, attribution, replanning, camera-ablations, longer, all (see `bench/grid.py`).
 """
 
 import argparse

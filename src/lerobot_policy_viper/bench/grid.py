@@ -142,6 +142,7 @@ class Cell:
     seed: int = 0
     lr: float | None = None  # set by the learning-rate search; None: the policy's own
     budget_min: float | None = None  # None: the track's
+    marks_min: tuple[float, ...] | None = None  # None: the track's marks within the budget
 
     @property
     def key(self) -> str:
@@ -161,6 +162,8 @@ class Cell:
 
     @property
     def marks(self) -> tuple[float, ...]:
+        if self.marks_min is not None:
+            return self.marks_min
         return tuple(m for m in self.track_spec.marks_min if m <= self.budget) or (self.budget,)
 
     @property
@@ -207,13 +210,19 @@ REPLANNING = ("viper-mu5", "viper-chunked")
 CAMERA_ABLATIONS = ("viper-pool2",)
 # The tasks of the camera track and of the ablations.
 TWO_TASKS = ("TransferCube-v0", "Insertion-v0")
+# The longer budget (issue 33): the tasks where 20 minutes left Viper short of Table I, Viper in its three
+# execution modes (one trained model) and ACT, each checkpoint evaluated at 20, 60 and 120 minutes.
+LONGER_TASKS = ("StackCube-v0", "CubeStorage-v0", "Insertion-v0")
+LONGER_POLICIES = ("viper", "viper-mu5", "viper-chunked", "act")
+LONGER_MIN = 120
+LONGER_MARKS = (20, 60, 120)
 LR_VALUES = (3e-5, 1e-4, 3e-4)
 LR_SEARCH_MIN = 10  # short runs
 
 
 def grid(name: str, seeds: int = 1) -> list[Cell]:
     """The named grid: "lr-search", "state", "camera", "ablations", "attribution", "replanning",
-    "camera-ablations", or "all"."""
+    "camera-ablations", "longer", or "all"."""
     tasks = list(TASKS)
     grids = {
         "lr-search": [Cell("TransferCube-v0", p, "state", 0, lr, LR_SEARCH_MIN) for p in BASELINES for lr in LR_VALUES],
@@ -224,10 +233,13 @@ def grid(name: str, seeds: int = 1) -> list[Cell]:
         "replanning": [Cell(t, p, "state", s) for t in tasks for p in REPLANNING for s in range(seeds)],
         "camera-ablations": [Cell(t, p, "camera", s) for t in TWO_TASKS for p in CAMERA_ABLATIONS
                              for s in range(seeds)],
+        # A second training seed on Stack Cube, whatever `seeds` says for the other tasks.
+        "longer": [Cell(t, p, "state", s, budget_min=LONGER_MIN, marks_min=LONGER_MARKS) for t in LONGER_TASKS
+                   for s in range(max(seeds, 2 if t == "StackCube-v0" else 1)) for p in LONGER_POLICIES],
     }
     if name == "all":
         cells = [c for g in ("lr-search", "state", "ablations", "attribution", "replanning", "camera",
-                             "camera-ablations") for c in grids[g]]
+                             "camera-ablations", "longer") for c in grids[g]]
         return list(dict.fromkeys(cells))  # a cell shared by two studies runs once
     if name not in grids:
         raise ValueError(f"Unknown grid {name!r}; valid: {sorted(grids) + ['all']}.")

@@ -12,7 +12,8 @@ from collections import defaultdict
 from pathlib import Path
 
 from ..tasks.tasks import TASKS, get_task
-from .grid import ABLATIONS, ATTRIBUTION, BASELINES, CAMERA_ABLATIONS, COMMON, CONFIGS, POLICIES, REPLANNING
+from .grid import (ABLATIONS, ATTRIBUTION, BASELINES, CAMERA_ABLATIONS, COMMON, CONFIGS, POLICIES, REPLANNING,
+                   TRACKS)
 from .runner import is_current, read_jsonl
 from .stats import overlap
 
@@ -296,17 +297,81 @@ def superseded_section(rows: list[dict], timing: dict) -> list[str]:
     return parts
 
 
+def is_longer(row: dict) -> bool:
+    """Whether a cell trained past its track's budget (the "longer budget" study, `grid("longer")`)."""
+    return row["budget_min"] > TRACKS[row["track"]].budget_min
+
+
+def _best(row_modes: list[tuple[dict, str]], mark: float) -> tuple[dict, str, dict] | None:
+    """(row, mode, evaluation) with the highest success at `mark` among (row, mode) pairs."""
+    found = [(r, m, e) for r, m in row_modes for e in r["evals"] if e["mode"] == m and e["mark_min"] == mark]
+    return max(found, key=lambda f: (f[2]["success_pct"], f[2]["avg_max_reward"] or 0.0), default=None)
+
+
+def longer_section(rows: list[dict], dest: Path) -> list[str]:
+    """The longer budget: per task and training seed, success of every policy and mode at each mark
+    (minutes of training, the checkpoint nearest it and its step in brackets), Viper's best mode against
+    ACT's best at each mark, and one success-versus-time PNG per task."""
+    if not rows:
+        return []
+    marks = sorted({e["mark_min"] for r in rows for e in r["evals"]})
+    budgets = ", ".join(sorted({f"{r['budget_min']:g}" for r in rows}))
+    lines = ["## Longer budget, state track", "",
+             f"Cells trained for {budgets} minutes with "
+             "checkpoints every 2.5 minutes; the checkpoint nearest each mark is evaluated on the same 50 "
+             "held-out seeds. Viper is one trained model per task and seed, executed at mu = 1 (viper, the "
+             "presets' mode), 5 (viper-mu5) and 50 (viper-chunked); ACT chunked, at mu = 1 and with temporal "
+             "ensembling. Learning rates are constant after warm-up, so a 20-minute checkpoint is what a "
+             "20-minute run gives.", "",
+             "| task | seed | policy (mode) | CPU | " + " | ".join(f"{m:g} min" for m in marks) + " |",
+             "|---|---|---|---|" + "---|" * len(marks)]
+    verdicts = []
+    for task in TASKS:
+        for seed in sorted({r["seed"] for r in rows if r["task"] == task}):
+            here = [r for r in rows if r["task"] == task and r["seed"] == seed]
+            for r in sorted(here, key=lambda r: r["policy"]):
+                for mode in sorted({e["mode"] for e in r["evals"]}):
+                    by_mark = {e["mark_min"]: e for e in r["evals"] if e["mode"] == mode}
+                    cells = [f"{_cell_text(by_mark[m])} ({by_mark[m]['train_min']:g} min, step {by_mark[m]['step']})"
+                             if m in by_mark else "-" for m in marks]
+                    lines.append(f"| {task} | {seed} | {r['policy']} ({mode}) | {cpu_of(r)[0] or 'not recorded'} | "
+                                 + " | ".join(cells) + " |")
+            viper = [(r, m) for r in here if r["policy"].startswith("viper") for m in {e["mode"] for e in r["evals"]}]
+            act = [(r, m) for r in here if r["policy"] == "act" for m in {e["mode"] for e in r["evals"]}]
+            for mark in marks:
+                v, a = _best(viper, mark), _best(act, mark)
+                if v is None or a is None:
+                    continue
+                (vr, vm, ve), (ar, am, ae) = v, a
+                if overlap(ve["wilson95_pct"], ae["wilson95_pct"]):
+                    verdict = "no measurable difference"
+                else:
+                    verdict = "Viper better" if ve["success_pct"] > ae["success_pct"] else "Viper worse"
+                verdicts.append(f"- {task}, seed {seed}, {mark:g} min: Viper's best mode ({vr['policy']}, {vm}) "
+                                f"{ve['success_pct']:.0f}% vs ACT's best ({am}) {ae['success_pct']:.0f}%: "
+                                f"{verdict}{same_cpu_note(vr, ar)}.")
+    lines += ["", *verdicts, ""] if verdicts else [""]
+    for task in TASKS:
+        series = [(f"{r['policy']} ({mode}) s{r['seed']}", [e for e in r["evals"] if e["mode"] == mode])
+                  for r in rows if r["task"] == task for mode in sorted({e["mode"] for e in r["evals"]})]
+        if series:
+            path = plot_success(series, f"{task}, state track, longer budget", dest / f"longer_{task}.png")
+            lines += [f"![{path.stem}]({path.name})", ""]
+    return lines
+
+
 def write_report(results: Path, dest: Path) -> Path:
     """report.md and the PNGs in `dest`, from `results` and the timing files beside it (if any)."""
     if not results.is_file():
         raise FileNotFoundError(f"no results file {results}: run `viper-bench run` first")
     every = read_jsonl(results)
-    rows = [r for r in every if is_current(r)]
+    current = [r for r in every if is_current(r)]
+    rows = [r for r in current if not is_longer(r)]  # the tracks' own budgets: every table but the longer one
     superseded = [r for r in every if not is_current(r)]
     measured = timing_files(results)
     timing = {key: t for m in measured for key, t in m["ms_per_action"].items()}
     dest.mkdir(parents=True, exist_ok=True)
-    parts = ["# viper-bench report", "", f"From `{results.name}` ({len(rows)} cells). Success at the track's budget "
+    parts = ["# viper-bench report", "", f"From `{results.name}` ({len(current)} cells). Success at the track's budget "
              "on 50 held-out seeds (100000+), Wilson 95% interval in brackets; a difference inside "
              "overlapping intervals is reported as no measurable effect.", "", *timing_note(measured)]
     for track in ("state", "camera"):
@@ -329,10 +394,11 @@ def write_report(results: Path, dest: Path) -> Path:
         parts += ["## Re-planning interval, state track", "", "One trained Viper model per task, executing mu = 1 "
                   "(viper), 5 or 50 of its predicted actions per plan.", "", table(rows, "state", policies, timing), "",
                   *comparisons(rows, "state", REPLANNING), "", *stages(rows, "state", policies)]
+    parts += longer_section([r for r in current if is_longer(r)], dest)
     if superseded:
-        parts += superseded_section(superseded, timing)
-    parts += speed_section(rows, read_jsonl(results.parent / "probes.jsonl"))
-    parts += configurations(rows)
+        parts += superseded_section([r for r in superseded if not is_longer(r)], timing)
+    parts += speed_section(current, read_jsonl(results.parent / "probes.jsonl"))
+    parts += configurations(current)
     lr_rows = [r for r in rows if r["lr"] is not None]
     if lr_rows:
         parts += ["## Learning-rate search", "", "| policy | lr | success | steps |", "|---|---|---|---|"]

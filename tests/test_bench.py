@@ -77,9 +77,12 @@ def test_grids_cover_the_issue_and_share_cells_once():
     assert Training(Path("unused"), no_vae).total_steps * 0.21 > 1.4 * 20 * 60  # its own step time, not ACT's
     assert "--policy.proprio_input_steps=1" in Cell("TransferCube-v0", "viper-proprio-1", "state").train_flags()
     replanning = grid("replanning")  # inference-only: evaluates each task's trained Viper at mu = 5 and 50
-    assert {(c.task, c.policy) for c in replanning} == {(t, p) for t in grid_mod.TASKS for p in ("viper-mu5", "viper-chunked")}
+    assert {(c.task, c.policy) for c in replanning} == {(t, p) for t in grid_mod.TASKS
+                                                        for p in ("viper-mu5", "viper-chunked", "viper-ensemble")}
     assert all(c.train_key == Cell(c.task, "viper", "state").key for c in replanning)
     assert POLICIES["viper-mu5"].eval_modes == {"mu5": ("--policy.n_action_steps=5",)}
+    assert POLICIES["viper-ensemble"].eval_modes == {"ensemble": ("--policy.n_action_steps=1",
+                                                                  "--policy.temporal_ensemble_coeff=0.01")}
     pooled = grid("camera-ablations")  # image-token pooling, ablated for success
     assert {(c.task, c.policy) for c in pooled} == {(t, "viper-pool2") for t in ("TransferCube-v0", "Insertion-v0")}
     assert set(pooled) <= set(everything) and all(c.marks == (30, 60) for c in pooled)
@@ -96,7 +99,7 @@ def test_the_longer_grid_evaluates_one_viper_model_per_seed_at_three_marks_and_t
     cells = {c.key: c for c in longer}
     mu5 = cells["StackCube-v0/state/viper-mu5/seed1/120min"]
     assert mu5.train_key == "StackCube-v0/state/viper/seed1/120min" and mu5.estimated_min() < 10
-    assert {c.policy for c in longer} == {"viper", "viper-mu5", "viper-chunked", "act"}
+    assert {c.policy for c in longer} == {"viper", "viper-mu5", "viper-chunked", "viper-ensemble", "act"}
     act = Training(Path("unused"), cells["CubeStorage-v0/state/act/seed0/120min"])
     assert act.total_steps * POLICIES["act"].s_per_step["state"] >= 1.5 * 120 * 60  # the budget ends it
     assert "--seed=1001" in mu5.train_flags()  # the second training seed

@@ -124,6 +124,12 @@ POLICIES: dict[str, PolicySpec] = {
                                 s_per_step={"state": 0.9}, trains_as="viper"),
     "viper-mu5": PolicySpec("viper-mu5", _VIPER, eval_modes={"mu5": ("--policy.n_action_steps=5",)},
                             s_per_step={"state": 0.9}, trains_as="viper"),
+    # Re-planning every step with ACT's temporal ensembling over the last horizon's plans (a remedy tried for
+    # mu = 1's late departures and slow pace on Stack Cube and Cube Storage; the paper's mode has none).
+    "viper-ensemble": PolicySpec("viper-ensemble", _VIPER,
+                                 eval_modes={"ensemble": ("--policy.n_action_steps=1",
+                                                          "--policy.temporal_ensemble_coeff=0.01")},
+                                 s_per_step={"state": 0.9}, trains_as="viper"),
     # The token-count option of the step-cost study (docs/performance.md) ablated for success: each camera's layer4 map average-pooled 2x2
     # (3x4 -> 2x2 image tokens per frame at 96x128; 15x20 -> 8x10 at 480x640). 12% off a camera
     # step in `benchmarks/profile_policy.py`, so calibrated 10% below Viper's 3.3 s.
@@ -204,8 +210,8 @@ ABLATIONS = ("viper-actions-only", "viper-horizon1", "viper-no-soft-constraints"
 ATTRIBUTION = ("viper-actions-only", "viper-one-extero-frame", "viper-proprio-1", "viper-chunked", "viper-cosine",
                "act-no-vae")
 # The re-planning interval: Viper's trained model executed mu = 5 (the paper's Fig. 6) and mu = 50 (a whole
-# chunk, as ACT by default) actions per plan instead of mu = 1, on every task.
-REPLANNING = ("viper-mu5", "viper-chunked")
+# chunk, as ACT by default) actions per plan instead of mu = 1, and mu = 1 with temporal ensembling, on every task.
+REPLANNING = ("viper-mu5", "viper-chunked", "viper-ensemble")
 # Camera-track variants of Viper against Viper on the same camera data, budget and seeds.
 CAMERA_ABLATIONS = ("viper-pool2",)
 # The tasks of the camera track and of the ablations.
@@ -213,7 +219,7 @@ TWO_TASKS = ("TransferCube-v0", "Insertion-v0")
 # The longer budget (issue 33): the tasks where 20 minutes left Viper short of Table I, Viper in its three
 # execution modes (one trained model) and ACT, each checkpoint evaluated at 20, 60 and 120 minutes.
 LONGER_TASKS = ("StackCube-v0", "CubeStorage-v0", "Insertion-v0")
-LONGER_POLICIES = ("viper", "viper-mu5", "viper-chunked", "act")
+LONGER_POLICIES = ("viper", "viper-mu5", "viper-chunked", "viper-ensemble", "act")
 LONGER_MIN = 120
 LONGER_MARKS = (20, 60, 120)
 LR_VALUES = (3e-5, 1e-4, 3e-4)

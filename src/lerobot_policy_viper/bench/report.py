@@ -320,7 +320,8 @@ def longer_section(rows: list[dict], dest: Path) -> list[str]:
              f"Cells trained for {budgets} minutes with "
              "checkpoints every 2.5 minutes; the checkpoint nearest each mark is evaluated on the same 50 "
              "held-out seeds. Viper is one trained model per task and seed, executed at mu = 1 (viper, the "
-             "presets' mode), 5 (viper-mu5) and 50 (viper-chunked); ACT chunked, at mu = 1 and with temporal "
+             "presets' mode), 5 (viper-mu5) and 50 (viper-chunked), and at mu = 1 with ACT's temporal ensembling "
+             "(viper-ensemble); ACT chunked, at mu = 1 and with temporal "
              "ensembling. Learning rates are constant after warm-up, so a 20-minute checkpoint is what a "
              "20-minute run gives.", "",
              "| task | seed | policy (mode) | CPU | " + " | ".join(f"{m:g} min" for m in marks) + " |",
@@ -392,7 +393,8 @@ def write_report(results: Path, dest: Path) -> Path:
     if any(r["policy"] in REPLANNING for r in rows):
         policies = ("viper", *REPLANNING)
         parts += ["## Re-planning interval, state track", "", "One trained Viper model per task, executing mu = 1 "
-                  "(viper), 5 or 50 of its predicted actions per plan.", "", table(rows, "state", policies, timing), "",
+                  "(viper), 5 or 50 of its predicted actions per plan, or mu = 1 with ACT's temporal ensembling "
+                  "(viper-ensemble).", "", table(rows, "state", policies, timing), "",
                   *comparisons(rows, "state", REPLANNING), "", *stages(rows, "state", policies)]
     parts += longer_section([r for r in current if is_longer(r)], dest)
     if superseded:

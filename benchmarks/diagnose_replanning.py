@@ -2,12 +2,13 @@
 each lead measured on one trained state-track checkpoint, on held-out seeds.
 
     .venv/bin/python benchmarks/diagnose_replanning.py --checkpoint <pretrained_model> --task StackCube-v0 \\
-        [--seeds 20] [--first-seed 100000] [--mu 1 5 50] [--max-steps 600] [--note "nothing else running"]
+        [--seeds 20] [--first-seed 100000] [--mu 1 5 50] [--ensemble 0.01] [--max-steps 600] [--note "..."]
 
 Per seed, the scripted demonstration of that seed (`demos.rollout.record_episode`: the expert's
 actions at every step of the same initial poses) and, per mu, one closed-loop episode of the
 checkpoint (`tasks.closed_loop.run_episode`, up to `--max-steps`, success at 400 steps counted
-apart). Measured:
+apart), and with `--ensemble m` one more at mu = 1 with ACT's temporal ensembling (weights
+exp(-m i) over the last horizon's plans; key "1e"). Measured:
 
 - **pauses the inputs cannot tell apart**: along the demonstration, the change of the model's
   normalised inputs (the proprio window and the environment-state frames) from one step to the
@@ -22,6 +23,12 @@ apart). Measured:
 - **open-loop against closed-loop error**: the action error against the expert's action at the
   same step, with the demonstration's own observations fed to the policy (open loop, teacher
   forcing) and along the policy's own episode (closed loop);
+- **pace**: with the demonstration's observations fed in, how much of the expert's step each
+  first action takes: the projection of (policy action - current joints) on (expert action -
+  current joints) over the expert's squared step, per arm, at the steps where that arm moves
+  (`step_share`; 1: the expert's pace, below 1: each executed action moves less than the expert's);
+- **lag**: per reward stage, the closed-loop episode's first step at that stage minus the
+  demonstration's (`stage_lag`; None where the episode never reached it);
 - **longer episodes**: success by 400 steps and by `--max-steps`;
 - **normalisation statistics**: the dimensions whose standard deviation in the checkpoint's
   statistics is tiny (a small input noise becomes a large normalised one).
@@ -40,6 +47,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from lerobot.envs.utils import preprocess_observation
+from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
@@ -52,6 +60,8 @@ from lerobot_policy_viper.tasks.closed_loop import run_episode
 
 ROOT = Path(__file__).resolve().parents[1]
 RIGHT_ARM = slice(7, 13)  # action / state layout: left arm 0-5, left gripper 6, right arm 7-12, right gripper 13
+ARMS = {"left": slice(0, 6), "right": RIGHT_ARM}
+STEP_MOVES = 2e-3  # rad: an expert step at least this long (per arm) counts in `step_share`
 STILL = 1e-4  # rad per step below which an arm counts as still
 MOVES = 0.02  # rad from the current command at which a planned arm counts as leaving
 TINY_STD = 1e-3
@@ -63,9 +73,11 @@ def load(checkpoint: Path):
     return policy.eval(), pre, post
 
 
-def at_mu(policy, mu: int):
-    """The same policy executing mu actions per plan (reset rebuilds the action queue for mu)."""
+def at_mu(policy, mu: int, ensemble: float | None = None):
+    """The same policy executing mu actions per plan (reset rebuilds the action queue for mu), or at
+    mu = 1 with ACT's temporal ensembling at coefficient `ensemble`."""
     policy.config.n_action_steps = mu
+    policy.temporal_ensembler = None if ensemble is None else ACTTemporalEnsembler(ensemble, policy.config.horizon)
     policy.reset()
     return policy
 
@@ -100,18 +112,47 @@ def slope(ts: list[int], ys: list[int]) -> float | None:
     return float(np.polyfit(ts, ys, 1)[0]) if len(ts) >= 3 else None
 
 
+def step_share(actions: np.ndarray, expert: np.ndarray, joints: np.ndarray) -> dict:
+    """Per arm, the median share of the expert's step that the policy's action takes from the
+    same joints: (a - q) . (a* - q) / |a* - q|^2 over the steps where |a* - q| >= STEP_MOVES."""
+    shares = {}
+    for name, arm in ARMS.items():
+        mine, theirs = actions[:, arm] - joints[:, arm], expert[:, arm] - joints[:, arm]
+        norm2 = (theirs ** 2).sum(1)
+        moving = norm2 >= STEP_MOVES ** 2
+        share = (mine * theirs).sum(1)[moving] / norm2[moving]
+        shares[name] = {"median": float(np.median(share)) if share.size else None, "steps": int(moving.sum())}
+    return shares
+
+
+def stage_lag(rewards, demo_rewards) -> dict:
+    """Per reward stage the demonstration reaches, the episode's first step there minus the demonstration's."""
+    def first(r, k):
+        hits = np.flatnonzero(np.asarray(r) >= k)
+        return int(hits[0]) if hits.size else None
+
+    lags = {}
+    for k in range(1, int(np.max(demo_rewards)) + 1):
+        mine, theirs = first(rewards, k), first(demo_rewards, k)
+        lags[str(k)] = None if mine is None or theirs is None else mine - theirs
+    return lags
+
+
 def open_loop(policy, pre, post, demo) -> dict:
     """Teacher forcing: the demonstration's observations in, the policy's first action against the expert's."""
     policy.reset()
-    errors, inputs = [], []
+    errors, inputs, actions = [], [], []
     for t in range(len(demo.actions)):
         batch = pre(preprocess_observation(observation(demo.states, demo.env_states, t)))
         inputs.append(torch.cat([batch[OBS_STATE].flatten(), batch[OBS_ENV_STATE].flatten()]).numpy())
         with torch.inference_mode():
             action = post(policy.select_action(batch))[0].numpy()
+        actions.append(action)
         errors.append(float(np.abs(action - demo.actions[t]).mean()))
     change = np.linalg.norm(np.diff(np.stack(inputs), axis=0), axis=1)  # per-step input change (normalised)
-    return {"action_l1": errors, "input_change": change.tolist()}
+    joints = demo.states[: len(demo.actions)]
+    return {"action_l1": errors, "input_change": change.tolist(),
+            "step_share": step_share(np.stack(actions), demo.actions, joints)}
 
 
 def closed_loop(policy, pre, post, demo, task: str, seed: int, max_steps: int) -> dict:
@@ -131,6 +172,7 @@ def closed_loop(policy, pre, post, demo, task: str, seed: int, max_steps: int) -
     l1 = [float(np.abs(a - demo.actions[t]).mean()) for t, a in enumerate(actions) if t < len(demo.actions)]
     return {"success": episode.success, "steps": episode.steps, "max_reward": episode.max_reward,
             "success_by_400": episode.success and episode.steps <= 400, "action_l1": l1,
+            "stage_lag": stage_lag(episode.rewards, demo.rewards),
             "plan_consistency": consistency, "plans": {t: post(plans[t]).numpy() for t in steps}}
 
 
@@ -181,6 +223,20 @@ def relative(path: Path) -> str:
     return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
 
 
+def mode_key(mu: int, ensemble: float | None) -> str:
+    return f"{mu}e" if ensemble is not None else str(mu)
+
+
+def median_lags(lags: list[dict]) -> dict:
+    """Per stage, the median lag over the episodes that reached it and how many did."""
+    stages = sorted({k for lag in lags for k in lag}, key=int)
+    out = {}
+    for k in stages:
+        reached = [lag[k] for lag in lags if lag.get(k) is not None]
+        out[k] = {"median": statistics.median(reached) if reached else None, "reached": len(reached)}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", type=Path, required=True, help="a state-track pretrained_model folder")
@@ -188,6 +244,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--first-seed", type=int, default=100_000, help="held-out seeds: the benchmark's 100000+")
     ap.add_argument("--mu", type=int, nargs="+", default=[1, 5, 50])
+    ap.add_argument("--ensemble", type=float, default=None, metavar="M",
+                    help="also run mu = 1 with ACT's temporal ensembling at this coefficient (key \"1e\")")
     ap.add_argument("--max-steps", type=int, default=600)
     ap.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     ap.add_argument("--out", type=Path, default=None)
@@ -197,6 +255,7 @@ def main() -> None:
     out = args.out or ROOT / "benchmarks" / "results" / "replanning" / f"{args.task}.json"
     env = AlohaTaskEnv(args.task, obs_type="state")
     per_seed = []
+    modes = [(mu, None) for mu in args.mu] + ([(1, args.ensemble)] if args.ensemble is not None else [])
     policy, pre, post = load(args.checkpoint)  # loaded once; every episode starts from reset()
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         demo = record_episode(env, seed)
@@ -211,18 +270,20 @@ def main() -> None:
             inside = change[long_pause[0]:long_pause[1]]
             row["input_change_in_pause"] = {"median": float(np.median(inside)), "min": float(inside.min()),
                                             "median_elsewhere": float(np.median(np.delete(change, range(*long_pause))))}
-        for mu in args.mu:
-            run = closed_loop(at_mu(policy, mu), pre, post, demo, args.task, seed, args.max_steps)
-            run["departures"] = departures(run.pop("plans"), long_pause) if mu == 1 else {}
-            row["mu"][str(mu)] = run
+        for mu, ensemble in modes:
+            run = closed_loop(at_mu(policy, mu, ensemble), pre, post, demo, args.task, seed, args.max_steps)
+            run["departures"] = departures(run.pop("plans"), long_pause) if (mu, ensemble) == (1, None) else {}
+            row["mu"][mode_key(mu, ensemble)] = run
         per_seed.append(row)
-        print(seed, {mu: (r["success_by_400"], r["success"], r["steps"]) for mu, r in row["mu"].items()}, flush=True)
+        print(seed, {mu: (r["success_by_400"], r["success"], r["steps"], r["stage_lag"]) for mu, r in row["mu"].items()},
+              flush=True)
     summary = {}
-    for mu in map(str, args.mu):
+    for mu in (mode_key(*m) for m in modes):
         runs = [r["mu"][mu] for r in per_seed]
         summary[mu] = {"success_by_400": sum(r["success_by_400"] for r in runs),
                        f"success_by_{args.max_steps}": sum(r["success"] for r in runs), "episodes": len(runs),
-                       "closed_loop_action_l1": statistics.mean(statistics.mean(r["action_l1"]) for r in runs)}
+                       "closed_loop_action_l1": statistics.mean(statistics.mean(r["action_l1"]) for r in runs),
+                       "stage_lag_median": median_lags([r["stage_lag"] for r in runs])}
         if mu == "1":
             slopes = [r["departures"].get("planned_departure_slope") for r in runs]
             summary[mu]["planned_departure_slope_median"] = statistics.median(s for s in slopes if s is not None) \
@@ -230,6 +291,8 @@ def main() -> None:
             summary[mu]["plan_consistency_mean"] = statistics.mean(statistics.mean(r["plan_consistency"]) for r in runs
                                                                    if r["plan_consistency"])
     summary["open_loop_action_l1"] = statistics.mean(statistics.mean(r["open_loop"]["action_l1"]) for r in per_seed)
+    shares = {arm: [v for r in per_seed if (v := r["open_loop"]["step_share"][arm]["median"]) is not None] for arm in ARMS}
+    summary["open_loop_step_share_median"] = {arm: statistics.median(v) if v else None for arm, v in shares.items()}
     line = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "machine": machine(),
             "cpu": cpu_key(machine_info()), "commit": commit(), "note": args.note,
             "command": "benchmarks/diagnose_replanning.py " + " ".join(sys.argv[1:]), "task": args.task,

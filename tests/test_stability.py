@@ -582,3 +582,37 @@ def test_drift_rates_and_restart_calibration_record_each_episode(trained, tmp_pa
     assert [r["seed"] for r in rows] == [100015, 100016]
     assert all(set(r["restart_success"]) <= {"5", "10"} and r["steps"] <= 15 for r in rows)
     assert "restart at step 5: " in out
+
+
+@pytest.mark.slow
+def test_diagnose_replanning_measures_pace_lag_and_the_ensembled_mode(trained, tmp_path):
+    """benchmarks/diagnose_replanning.py on a real (tiny) checkpoint: the step share of the open
+    loop per arm, the stage lag of every closed-loop mode, and mu = 1 with temporal ensembling."""
+    ckpt, _ = trained
+    out = tmp_path / "diag.json"
+    run([BIN / "python", "benchmarks/diagnose_replanning.py", "--checkpoint", ckpt, "--task", "TransferCube-v0",
+         "--seeds", "1", "--mu", "1", "--ensemble", "0.01", "--max-steps", "30", "--out", out])
+    result = json.loads(out.read_text())
+    seed = result["seeds"][0]
+    assert set(seed["mu"]) == {"1", "1e"} and set(result["summary"]) >= {"1", "1e", "open_loop_step_share_median"}
+    shares = seed["open_loop"]["step_share"]
+    assert set(shares) == {"left", "right"} and shares["right"]["steps"] > 0
+    assert all(run_["steps"] <= 30 and set(run_["stage_lag"]) == {"1", "2", "3", "4"} for run_ in seed["mu"].values())
+    assert result["command"].startswith("benchmarks/diagnose_replanning.py --checkpoint")
+
+
+def test_step_share_and_stage_lag_read_pace_and_delay():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("diagnose_replanning", "benchmarks/diagnose_replanning.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    joints = np.zeros((4, 14))
+    expert = np.zeros((4, 14))
+    expert[:, 7] = 0.01  # the right arm's expert moves 0.01 rad per step, the left arm not at all
+    half = expert / 2
+    half[:, 0] = 0.5  # a left-arm move where the expert holds still counts nowhere
+    shares = diag.step_share(half, expert, joints)
+    assert shares["right"] == {"median": pytest.approx(0.5), "steps": 4} and shares["left"] == {"median": None, "steps": 0}
+    demo = [0, 1, 1, 2, 3, 4]
+    assert diag.stage_lag([0, 0, 0, 1, 1, 2, 2, 2], demo) == {"1": 2, "2": 2, "3": None, "4": None}

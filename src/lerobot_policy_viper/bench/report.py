@@ -317,8 +317,8 @@ def longer_section(rows: list[dict], dest: Path) -> list[str]:
     marks = sorted({e["mark_min"] for r in rows for e in r["evals"]})
     budgets = ", ".join(sorted({f"{r['budget_min']:g}" for r in rows}))
     lines = ["## Longer budget, state track", "",
-             f"Cells trained for {budgets} minutes with "
-             "checkpoints every 2.5 minutes; the checkpoint nearest each mark is evaluated on the same 50 "
+             f"Cells trained for {budgets} minutes with checkpoints every "
+             f"{TRACKS['state'].save_min:g} minutes; the checkpoint nearest each mark is evaluated on the same 50 "
              "held-out seeds. Viper is one trained model per task and seed, executed at mu = 1 (viper, the "
              "presets' mode), 5 (viper-mu5) and 50 (viper-chunked), and at mu = 1 with ACT's temporal ensembling "
              "(viper-ensemble); ACT chunked, at mu = 1 and with temporal "

@@ -62,6 +62,14 @@ def _mean(values: list[float]) -> str:
     return f"{sum(values) / len(values):.2f}" if values else "-"
 
 
+def verdict(label: str, a: dict, b: dict) -> str:
+    """The verdict on evaluation `a` (of `label`) against `b`: no measurable difference where their
+    Wilson intervals overlap, else whether `label` is better or worse."""
+    if overlap(a["wilson95_pct"], b["wilson95_pct"]):
+        return "no measurable difference"
+    return f"{label} better" if a["success_pct"] > b["success_pct"] else f"{label} worse"
+
+
 def comparisons(rows: list[dict], track: str, against: tuple[str, ...] = BASELINES) -> list[str]:
     """Plain statements, per task at the budget: every mode of the policies `against` measured against
     the policy it is compared to (`PolicySpec.compare_to`: Viper in its first mode, or an ACT variant
@@ -79,12 +87,8 @@ def comparisons(rows: list[dict], track: str, against: tuple[str, ...] = BASELIN
                 b_row, b = ref
                 o = final_eval(r, mode)
                 label = "Viper" if base == "viper" else f"{base} ({mode})"
-                if overlap(b["wilson95_pct"], o["wilson95_pct"]):
-                    verdict = "no measurable difference"
-                else:
-                    verdict = f"{label} better" if b["success_pct"] > o["success_pct"] else f"{label} worse"
                 out.append(f"- {task}, {track}: {label} {b['success_pct']:.0f}% vs {r['policy']} ({mode}) "
-                           f"{o['success_pct']:.0f}%: {verdict}{same_cpu_note(b_row, r)}.")
+                           f"{o['success_pct']:.0f}%: {verdict(label, b, o)}{same_cpu_note(b_row, r)}.")
     return out
 
 
@@ -344,13 +348,9 @@ def longer_section(rows: list[dict], dest: Path) -> list[str]:
                 if v is None or a is None:
                     continue
                 (vr, vm, ve), (ar, am, ae) = v, a
-                if overlap(ve["wilson95_pct"], ae["wilson95_pct"]):
-                    verdict = "no measurable difference"
-                else:
-                    verdict = "Viper better" if ve["success_pct"] > ae["success_pct"] else "Viper worse"
                 verdicts.append(f"- {task}, seed {seed}, {mark:g} min: Viper's best mode ({vr['policy']}, {vm}) "
                                 f"{ve['success_pct']:.0f}% vs ACT's best ({am}) {ae['success_pct']:.0f}%: "
-                                f"{verdict}{same_cpu_note(vr, ar)}.")
+                                f"{verdict('Viper', ve, ae)}{same_cpu_note(vr, ar)}.")
     lines += ["", *verdicts, ""] if verdicts else [""]
     for task in TASKS:
         series = [(f"{r['policy']} ({mode}) s{r['seed']}", [e for e in r["evals"] if e["mode"] == mode])

@@ -26,7 +26,8 @@ exp(-m i) over the last horizon's plans; key "1e"). Measured:
 - **pace**: with the demonstration's observations fed in, how much of the expert's step each
   first action takes: the projection of (policy action - current joints) on (expert action -
   current joints) over the expert's squared step, per arm, at the steps where that arm moves
-  (`step_share`; 1: the expert's pace, below 1: each executed action moves less than the expert's);
+  (`step_share`; 1: the expert's pace, below 1: each executed action moves less than the expert's),
+  over the whole demonstration and per reward stage the demonstration is at (`step_share_by_stage`);
 - **lag**: per reward stage, the closed-loop episode's first step at that stage minus the
   demonstration's (`stage_lag`; None where the episode never reached it);
 - **longer episodes**: success by 400 steps and by `--max-steps`;
@@ -125,6 +126,13 @@ def step_share(actions: np.ndarray, expert: np.ndarray, joints: np.ndarray) -> d
     return shares
 
 
+def step_share_by_stage(actions: np.ndarray, expert: np.ndarray, joints: np.ndarray, stages) -> dict:
+    """`step_share` over the steps at each reward stage of the demonstration (its reward at that step)."""
+    stages = np.asarray(stages)[: len(actions)]
+    return {str(k): step_share(actions[stages == k], expert[stages == k], joints[stages == k])
+            for k in np.unique(stages).astype(int)}
+
+
 def stage_lag(rewards, demo_rewards) -> dict:
     """Per reward stage the demonstration reaches, the episode's first step there minus the demonstration's."""
     def first(r, k):
@@ -152,7 +160,8 @@ def open_loop(policy, pre, post, demo) -> dict:
     change = np.linalg.norm(np.diff(np.stack(inputs), axis=0), axis=1)  # per-step input change (normalised)
     joints = demo.states[: len(demo.actions)]
     return {"action_l1": errors, "input_change": change.tolist(),
-            "step_share": step_share(np.stack(actions), demo.actions, joints)}
+            "step_share": step_share(np.stack(actions), demo.actions, joints),
+            "step_share_by_stage": step_share_by_stage(np.stack(actions), demo.actions, joints, demo.rewards)}
 
 
 def closed_loop(policy, pre, post, demo, task: str, seed: int, max_steps: int) -> dict:
@@ -293,6 +302,14 @@ def main() -> None:
     summary["open_loop_action_l1"] = statistics.mean(statistics.mean(r["open_loop"]["action_l1"]) for r in per_seed)
     shares = {arm: [v for r in per_seed if (v := r["open_loop"]["step_share"][arm]["median"]) is not None] for arm in ARMS}
     summary["open_loop_step_share_median"] = {arm: statistics.median(v) if v else None for arm, v in shares.items()}
+    by_stage = {}
+    for r in per_seed:
+        for k, arms in r["open_loop"]["step_share_by_stage"].items():
+            for arm, v in arms.items():
+                if v["median"] is not None:
+                    by_stage.setdefault(k, {}).setdefault(arm, []).append(v["median"])
+    summary["open_loop_step_share_by_stage_median"] = {
+        k: {arm: statistics.median(v) for arm, v in arms.items()} for k, arms in sorted(by_stage.items())}
     line = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "machine": machine(),
             "cpu": cpu_key(machine_info()), "commit": commit(), "note": args.note,
             "command": "benchmarks/diagnose_replanning.py " + " ".join(sys.argv[1:]), "task": args.task,

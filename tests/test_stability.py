@@ -597,6 +597,9 @@ def test_diagnose_replanning_measures_pace_lag_and_the_ensembled_mode(trained, t
     assert set(seed["mu"]) == {"1", "1e"} and set(result["summary"]) >= {"1", "1e", "open_loop_step_share_median"}
     shares = seed["open_loop"]["step_share"]
     assert set(shares) == {"left", "right"} and shares["right"]["steps"] > 0
+    by_stage = seed["open_loop"]["step_share_by_stage"]
+    assert "0" in by_stage and sum(v["right"]["steps"] for v in by_stage.values()) == shares["right"]["steps"]
+    assert set(result["summary"]["open_loop_step_share_by_stage_median"]) <= set(by_stage)
     assert all(run_["steps"] <= 30 and set(run_["stage_lag"]) == {"1", "2", "3", "4"} for run_ in seed["mu"].values())
     assert result["command"].startswith("benchmarks/diagnose_replanning.py --checkpoint")
 
@@ -614,5 +617,9 @@ def test_step_share_and_stage_lag_read_pace_and_delay():
     half[:, 0] = 0.5  # a left-arm move where the expert holds still counts nowhere
     shares = diag.step_share(half, expert, joints)
     assert shares["right"] == {"median": pytest.approx(0.5), "steps": 4} and shares["left"] == {"median": None, "steps": 0}
+    full = expert.copy()
+    by_stage = diag.step_share_by_stage(np.concatenate([half[:2], full[2:]]), expert, joints, [0, 0, 1, 1, 2])
+    assert set(by_stage) == {"0", "1"}  # the demo's stages at the 4 steps (its reward list may run longer)
+    assert by_stage["0"]["right"]["median"] == pytest.approx(0.5) and by_stage["1"]["right"]["median"] == pytest.approx(1.0)
     demo = [0, 1, 1, 2, 3, 4]
     assert diag.stage_lag([0, 0, 0, 1, 1, 2, 2, 2], demo) == {"1": 2, "2": 2, "3": None, "4": None}

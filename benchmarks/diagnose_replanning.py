@@ -158,10 +158,10 @@ def open_loop(policy, pre, post, demo) -> dict:
         actions.append(action)
         errors.append(float(np.abs(action - demo.actions[t]).mean()))
     change = np.linalg.norm(np.diff(np.stack(inputs), axis=0), axis=1)  # per-step input change (normalised)
-    joints = demo.states[: len(demo.actions)]
+    joints, actions = demo.states[: len(demo.actions)], np.stack(actions)
     return {"action_l1": errors, "input_change": change.tolist(),
-            "step_share": step_share(np.stack(actions), demo.actions, joints),
-            "step_share_by_stage": step_share_by_stage(np.stack(actions), demo.actions, joints, demo.rewards)}
+            "step_share": step_share(actions, demo.actions, joints),
+            "step_share_by_stage": step_share_by_stage(actions, demo.actions, joints, demo.rewards)}
 
 
 def closed_loop(policy, pre, post, demo, task: str, seed: int, max_steps: int) -> dict:

@@ -265,6 +265,24 @@ def test_a_comparison_says_when_its_cells_trained_on_different_cpus(tmp_path):
     assert "CPU B [2/2] avx2 (inferred: its s/step matches that CPU's)" in report
 
 
+def test_a_longer_budget_verdict_names_a_days_speed_on_the_same_cpu_model(tmp_path):
+    """Same CPU model, probes 1.66x apart: the verdict says whose day was faster; probes within
+    `PROBE_SPREAD` of each other stay unmentioned."""
+    viper, act = _longer("StackCube-v0", "viper", (88, 100, 98)), _longer("StackCube-v0", "act", (0, 0, 10), "ensemble")
+    viper["probe_s"], act["probe_s"] = 0.309, 0.186
+    viper2, act2 = _longer("StackCube-v0", "viper", (88, 100, 98), seed=1), _longer("StackCube-v0", "act", (0, 0, 10), "chunk", seed=1)
+    viper2["probe_s"], act2["probe_s"] = 0.300, 0.280
+    for r in (viper, act, viper2, act2):
+        r["script_version"] = SCRIPT_VERSIONS["StackCube-v0"]
+    results = tmp_path / "results.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in (viper, act, viper2, act2)))
+    longer = write_report(results, tmp_path / "out").read_text().split("## Longer budget, state track")[1]
+    assert ("- StackCube-v0, seed 0, 120 min: Viper's best mode (viper, default) 98% vs ACT's best (ensemble) 10%: "
+            "Viper better (same CPU model, probes 0.309 / 0.186 s: act's day 1.66x faster).") in longer
+    assert ("- StackCube-v0, seed 1, 120 min: Viper's best mode (viper, default) 98% vs ACT's best (chunk) 10%: "
+            "Viper better.") in longer
+
+
 def test_timing_refuses_results_whose_models_are_not_on_disk(tmp_path, capsys):
     results = tmp_path / "results.jsonl"
     results.write_text(json.dumps(_row("TransferCube-v0", "viper", 88)) + "\n")

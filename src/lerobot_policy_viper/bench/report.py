@@ -100,14 +100,24 @@ def cpu_of(row: dict) -> tuple[str | None, bool]:
     return row.get("cpu_likely"), bool(row.get("cpu_likely"))
 
 
+PROBE_SPREAD = 1.15  # probes further apart than this are a different day's speed, worth saying
+
+
 def same_cpu_note(a: dict, b: dict) -> str:
-    """"" when both rows trained on one recorded CPU model; otherwise what is known of the two."""
+    """"" when both rows trained on one recorded CPU model at about one speed; otherwise what is known
+    of the two: different or unrecorded CPU models, or (same model) speed probes `PROBE_SPREAD` apart,
+    since the host's speed moves from day to day and a wall-clock budget buys steps at that speed."""
     (ca, ia), (cb, ib) = cpu_of(a), cpu_of(b)
     if ca is None or cb is None:
         return " (a CPU model not recorded)"
     if ca != cb:
         return f" (different CPUs: {ca} / {cb}{', inferred' if ia or ib else ''})"
-    return " (same CPU, inferred)" if ia or ib else ""
+    parts = ["same CPU, inferred"] if ia or ib else []
+    pa, pb = a.get("probe_s"), b.get("probe_s")
+    if pa and pb and max(pa, pb) / min(pa, pb) >= PROBE_SPREAD:
+        faster = a["policy"] if pa < pb else b["policy"]
+        parts.append(f"same CPU model, probes {pa:.3f} / {pb:.3f} s: {faster}'s day {max(pa, pb) / min(pa, pb):.2f}x faster")
+    return f" ({'; '.join(parts)})" if parts else ""
 
 
 def _reference(rows: list[dict], policy: str, seed: int, mode: str | None) -> tuple[dict, dict] | None:
@@ -327,7 +337,8 @@ def longer_section(rows: list[dict], dest: Path) -> list[str]:
              "presets' mode), 5 (viper-mu5) and 50 (viper-chunked), and at mu = 1 with ACT's temporal ensembling "
              "(viper-ensemble); ACT chunked, at mu = 1 and with temporal "
              "ensembling. Learning rates are constant after warm-up, so a 20-minute checkpoint is what a "
-             "20-minute run gives.", "",
+             "20-minute run gives. A verdict names the two cells' speed probes where they differ by "
+             f"{PROBE_SPREAD:g}x or more on one CPU model: a slower day buys fewer steps by each mark.", "",
              "| task | seed | policy (mode) | CPU | " + " | ".join(f"{m:g} min" for m in marks) + " |",
              "|---|---|---|---|" + "---|" * len(marks)]
     verdicts = []

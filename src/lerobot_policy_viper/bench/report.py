@@ -112,12 +112,12 @@ def same_cpu_note(a: dict, b: dict) -> str:
         return " (a CPU model not recorded)"
     if ca != cb:
         return f" (different CPUs: {ca} / {cb}{', inferred' if ia or ib else ''})"
-    parts = ["same CPU, inferred"] if ia or ib else []
+    same = "same CPU, inferred" if ia or ib else "same CPU model"
     pa, pb = a.get("probe_s"), b.get("probe_s")
     if pa and pb and max(pa, pb) / min(pa, pb) >= PROBE_SPREAD:
         faster = a["policy"] if pa < pb else b["policy"]
-        parts.append(f"same CPU model, probes {pa:.3f} / {pb:.3f} s: {faster}'s day {max(pa, pb) / min(pa, pb):.2f}x faster")
-    return f" ({'; '.join(parts)})" if parts else ""
+        return f" ({same}, probes {pa:.3f} / {pb:.3f} s: {faster}'s day {max(pa, pb) / min(pa, pb):.2f}x faster)"
+    return f" ({same})" if ia or ib else ""
 
 
 def _reference(rows: list[dict], policy: str, seed: int, mode: str | None) -> tuple[dict, dict] | None:

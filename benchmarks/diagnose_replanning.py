@@ -28,6 +28,9 @@ exp(-m i) over the last horizon's plans; key "1e"). Measured:
   current joints) over the expert's squared step, per arm, at the steps where that arm moves
   (`step_share`; 1: the expert's pace, below 1: each executed action moves less than the expert's),
   over the whole demonstration and per reward stage the demonstration is at (`step_share_by_stage`);
+- **closed-loop pace**: along the policy's own episode, per reward stage it is at and per arm, the
+  mean step length |a - q| of its executed actions over the demonstration's mean step length at the
+  same stage (`pace_by_stage`; 1: the expert's pace; no time alignment needed);
 - **lag**: per reward stage, the closed-loop episode's first step at that stage minus the
   demonstration's (`stage_lag`; None where the episode never reached it);
 - **longer episodes**: success by 400 steps and by `--max-steps`;
@@ -133,6 +136,27 @@ def step_share_by_stage(actions: np.ndarray, expert: np.ndarray, joints: np.ndar
             for k in np.unique(stages).astype(int)}
 
 
+def mean_step_by_stage(actions: np.ndarray, joints: np.ndarray, stages) -> dict:
+    """Per reward stage (the reward after each step) and arm, the mean step length |a - q| and the steps."""
+    stages = np.asarray(stages)[: len(actions)]
+    out = {}
+    for k in np.unique(stages).astype(int):
+        at = stages == k
+        out[str(k)] = {name: {"mean": float(np.linalg.norm(actions[at][:, arm] - joints[at][:, arm], axis=1).mean()),
+                              "steps": int(at.sum())} for name, arm in ARMS.items()}
+    return out
+
+
+def pace_by_stage(actions: np.ndarray, joints: np.ndarray, stages, demo) -> dict:
+    """Closed-loop pace: per stage the episode reached and arm, its mean step length over the
+    demonstration's at that stage (None where the demonstration never is at that stage or holds still)."""
+    mine = mean_step_by_stage(actions, joints, stages)
+    theirs = mean_step_by_stage(demo.actions, demo.states[: len(demo.actions)], demo.rewards)
+    return {k: {arm: {"ratio": m[arm]["mean"] / theirs[k][arm]["mean"]
+                      if k in theirs and theirs[k][arm]["mean"] > 0 else None, "steps": m[arm]["steps"]}
+                for arm in ARMS} for k, m in mine.items()}
+
+
 def stage_lag(rewards, demo_rewards) -> dict:
     """Per reward stage the demonstration reaches, the episode's first step there minus the demonstration's."""
     def first(r, k):
@@ -166,15 +190,16 @@ def open_loop(policy, pre, post, demo) -> dict:
 
 def closed_loop(policy, pre, post, demo, task: str, seed: int, max_steps: int) -> dict:
     """The policy's own episode from the demonstration's seed; every plan's actions kept."""
-    plans, actions, last = {}, [], [None]
+    plans, actions, joints, last = {}, [], [], [None]
+    env = AlohaTaskEnv(task, obs_type="state")
 
     def on_action(t, batch, action):
         if policy.last_plan is not last[0]:  # a new plan was made at this step
             plans[t], last[0] = policy.last_plan["action"][0].clone(), policy.last_plan
         actions.append(post(action)[0].numpy())
+        joints.append(np.array(env.sim.agent_pos, dtype=np.float64))  # q_t, before the action is applied
 
-    episode = run_episode(policy, pre, post, AlohaTaskEnv(task, obs_type="state"), seed, max_steps=max_steps,
-                          on_action=on_action)
+    episode = run_episode(policy, pre, post, env, seed, max_steps=max_steps, on_action=on_action)
     steps = sorted(plans)
     consistency = [float((plans[a][1:] - plans[b][:-1]).abs().mean()) for a, b in zip(steps, steps[1:])
                    if b == a + 1]
@@ -182,6 +207,7 @@ def closed_loop(policy, pre, post, demo, task: str, seed: int, max_steps: int) -
     return {"success": episode.success, "steps": episode.steps, "max_reward": episode.max_reward,
             "success_by_400": episode.success and episode.steps <= 400, "action_l1": l1,
             "stage_lag": stage_lag(episode.rewards, demo.rewards),
+            "pace_by_stage": pace_by_stage(np.stack(actions), np.stack(joints), episode.rewards, demo),
             "plan_consistency": consistency, "plans": {t: post(plans[t]).numpy() for t in steps}}
 
 
@@ -293,6 +319,14 @@ def main() -> None:
                        f"success_by_{args.max_steps}": sum(r["success"] for r in runs), "episodes": len(runs),
                        "closed_loop_action_l1": statistics.mean(statistics.mean(r["action_l1"]) for r in runs),
                        "stage_lag_median": median_lags([r["stage_lag"] for r in runs])}
+        paces = {}
+        for r in runs:
+            for k, arms in r["pace_by_stage"].items():
+                for arm, v in arms.items():
+                    if v["ratio"] is not None:
+                        paces.setdefault(k, {}).setdefault(arm, []).append(v["ratio"])
+        summary[mu]["pace_by_stage_median"] = {k: {arm: statistics.median(v) for arm, v in arms.items()}
+                                               for k, arms in sorted(paces.items())}
         if mu == "1":
             slopes = [r["departures"].get("planned_departure_slope") for r in runs]
             summary[mu]["planned_departure_slope_median"] = statistics.median(s for s in slopes if s is not None) \

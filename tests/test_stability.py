@@ -601,6 +601,9 @@ def test_diagnose_replanning_measures_pace_lag_and_the_ensembled_mode(trained, t
     assert "0" in by_stage and sum(v["right"]["steps"] for v in by_stage.values()) == shares["right"]["steps"]
     assert set(result["summary"]["open_loop_step_share_by_stage_median"]) <= set(by_stage)
     assert all(run_["steps"] <= 30 and set(run_["stage_lag"]) == {"1", "2", "3", "4"} for run_ in seed["mu"].values())
+    for mode, run_ in seed["mu"].items():  # closed-loop pace: every executed step counted once, per stage reached
+        assert sum(v["right"]["steps"] for v in run_["pace_by_stage"].values()) == run_["steps"]
+        assert set(result["summary"][mode]["pace_by_stage_median"]) <= set(run_["pace_by_stage"])
     assert result["command"].startswith("benchmarks/diagnose_replanning.py --checkpoint")
 
 
@@ -623,3 +626,10 @@ def test_step_share_and_stage_lag_read_pace_and_delay():
     assert by_stage["0"]["right"]["median"] == pytest.approx(0.5) and by_stage["1"]["right"]["median"] == pytest.approx(1.0)
     demo = [0, 1, 1, 2, 3, 4]
     assert diag.stage_lag([0, 0, 0, 1, 1, 2, 2, 2], demo) == {"1": 2, "2": 2, "3": None, "4": None}
+    # closed-loop pace: the episode at stage 0 moves its right arm at half the demonstration's step there,
+    # at stage 1 (never the demonstration's stage) it has no reference
+    from types import SimpleNamespace
+    recorded = SimpleNamespace(actions=expert, states=joints, rewards=np.zeros(4))
+    pace = diag.pace_by_stage(np.concatenate([half[:3], full[3:]]), joints, [0, 0, 0, 1], recorded)
+    assert pace["0"]["right"] == {"ratio": pytest.approx(0.5), "steps": 3} and pace["0"]["left"]["ratio"] is None
+    assert pace["1"]["right"] == {"ratio": None, "steps": 1}

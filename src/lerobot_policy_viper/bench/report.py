@@ -100,7 +100,7 @@ def cpu_of(row: dict) -> tuple[str | None, bool]:
     return row.get("cpu_likely"), bool(row.get("cpu_likely"))
 
 
-PROBE_SPREAD = 1.15  # probes further apart than this are a different day's speed, worth saying
+PROBE_SPREAD = 1.15  # probes this far apart or more (ratio) are a different day's speed, worth saying
 
 
 def same_cpu_note(a: dict, b: dict) -> str:

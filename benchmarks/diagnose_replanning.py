@@ -272,6 +272,17 @@ def median_lags(lags: list[dict]) -> dict:
     return out
 
 
+def median_by_stage(per_seed: list[dict], field: str) -> dict:
+    """Per stage and arm, the median over seeds of `field` in {stage: {arm: {field: value}}} (None skipped)."""
+    values = {}
+    for stages in per_seed:
+        for k, arms in stages.items():
+            for arm, v in arms.items():
+                if v[field] is not None:
+                    values.setdefault(k, {}).setdefault(arm, []).append(v[field])
+    return {k: {arm: statistics.median(v) for arm, v in arms.items()} for k, arms in sorted(values.items())}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", type=Path, required=True, help="a state-track pretrained_model folder")
@@ -319,14 +330,7 @@ def main() -> None:
                        f"success_by_{args.max_steps}": sum(r["success"] for r in runs), "episodes": len(runs),
                        "closed_loop_action_l1": statistics.mean(statistics.mean(r["action_l1"]) for r in runs),
                        "stage_lag_median": median_lags([r["stage_lag"] for r in runs])}
-        paces = {}
-        for r in runs:
-            for k, arms in r["pace_by_stage"].items():
-                for arm, v in arms.items():
-                    if v["ratio"] is not None:
-                        paces.setdefault(k, {}).setdefault(arm, []).append(v["ratio"])
-        summary[mu]["pace_by_stage_median"] = {k: {arm: statistics.median(v) for arm, v in arms.items()}
-                                               for k, arms in sorted(paces.items())}
+        summary[mu]["pace_by_stage_median"] = median_by_stage([r["pace_by_stage"] for r in runs], "ratio")
         if mu == "1":
             slopes = [r["departures"].get("planned_departure_slope") for r in runs]
             summary[mu]["planned_departure_slope_median"] = statistics.median(s for s in slopes if s is not None) \
@@ -336,14 +340,8 @@ def main() -> None:
     summary["open_loop_action_l1"] = statistics.mean(statistics.mean(r["open_loop"]["action_l1"]) for r in per_seed)
     shares = {arm: [v for r in per_seed if (v := r["open_loop"]["step_share"][arm]["median"]) is not None] for arm in ARMS}
     summary["open_loop_step_share_median"] = {arm: statistics.median(v) if v else None for arm, v in shares.items()}
-    by_stage = {}
-    for r in per_seed:
-        for k, arms in r["open_loop"]["step_share_by_stage"].items():
-            for arm, v in arms.items():
-                if v["median"] is not None:
-                    by_stage.setdefault(k, {}).setdefault(arm, []).append(v["median"])
-    summary["open_loop_step_share_by_stage_median"] = {
-        k: {arm: statistics.median(v) for arm, v in arms.items()} for k, arms in sorted(by_stage.items())}
+    summary["open_loop_step_share_by_stage_median"] = median_by_stage(
+        [r["open_loop"]["step_share_by_stage"] for r in per_seed], "median")
     line = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "machine": machine(),
             "cpu": cpu_key(machine_info()), "commit": commit(), "note": args.note,
             "command": "benchmarks/diagnose_replanning.py " + " ".join(sys.argv[1:]), "task": args.task,

@@ -31,6 +31,11 @@ exp(-m i) over the last horizon's plans; key "1e"). Measured:
 - **closed-loop pace**: along the policy's own episode, per reward stage it is at and per arm, the
   mean step length |a - q| of its executed actions over the demonstration's mean step length at the
   same stage (`pace_by_stage`; 1: the expert's pace; no time alignment needed);
+- **where the carried object is against its goal** (the task's first object against its second:
+  the cube over the container, the red cube over the blue one, the peg over the socket), per reward
+  stage the episode is at: the closest horizontal offset (max over x and y) and the height above the
+  goal there, the steps spent over the goal (offset below `GOAL_XY`, the container's opening) and
+  the last step's offset and height (`goal_approach_by_stage`; for the demonstration too);
 - **lag**: per reward stage, the closed-loop episode's first step at that stage minus the
   demonstration's (`stage_lag`; None where the episode never reached it);
 - **longer episodes**: success by 400 steps and by `--max-steps`;
@@ -69,6 +74,8 @@ STEP_MOVES = 2e-3  # rad: an expert step at least this long (per arm) counts in 
 STILL = 1e-4  # rad per step below which an arm counts as still
 MOVES = 0.02  # rad from the current command at which a planned arm counts as leaving
 TINY_STD = 1e-3
+GOAL_FIELDS = ("steps", "xy_min", "dz_at_xy_min", "over_goal_steps", "xy_last", "dz_last")
+GOAL_XY = 0.05  # m: horizontal offset under which the carried object is over its goal (CubeStorage._inside)
 
 
 def load(checkpoint: Path):
@@ -157,6 +164,26 @@ def pace_by_stage(actions: np.ndarray, joints: np.ndarray, stages, demo) -> dict
                 for arm in ARMS} for k, m in mine.items()}
 
 
+def goal_approach_by_stage(env_states: np.ndarray, stages) -> dict | None:
+    """Per reward stage the episode is at, where the first object is against the second (positions:
+    the first 3 of each free joint's 7 qpos): steps, closest horizontal offset, height there, steps over
+    the goal, and the stage's last offset and height (m). None for a one-object task."""
+    env_states = np.asarray(env_states)
+    if env_states.shape[1] < 14:
+        return None
+    rel = env_states[:, 0:3] - env_states[:, 7:10]
+    xy = np.abs(rel[:, :2]).max(axis=1)
+    stages = np.asarray(stages)[: len(env_states)]
+    out = {}
+    for k in np.unique(stages):
+        at = np.flatnonzero(stages == k)
+        closest, last = at[np.argmin(xy[at])], at[-1]
+        out[str(int(k))] = {"steps": int(at.size), "xy_min": float(xy[closest]), "dz_at_xy_min": float(rel[closest, 2]),
+                            "over_goal_steps": int((xy[at] < GOAL_XY).sum()),
+                            "xy_last": float(xy[last]), "dz_last": float(rel[last, 2])}
+    return out
+
+
 def stage_lag(rewards, demo_rewards) -> dict:
     """Per reward stage the demonstration reaches, the episode's first step there minus the demonstration's."""
     def first(r, k):
@@ -190,7 +217,7 @@ def open_loop(policy, pre, post, demo) -> dict:
 
 def closed_loop(policy, pre, post, demo, task: str, seed: int, max_steps: int) -> dict:
     """The policy's own episode from the demonstration's seed; every plan's actions kept."""
-    plans, actions, joints, last = {}, [], [], [None]
+    plans, actions, joints, objects, last = {}, [], [], [], [None]
     env = AlohaTaskEnv(task, obs_type="state")
 
     def on_action(t, batch, action):
@@ -198,6 +225,7 @@ def closed_loop(policy, pre, post, demo, task: str, seed: int, max_steps: int) -
             plans[t], last[0] = policy.last_plan["action"][0].clone(), policy.last_plan
         actions.append(post(action)[0].numpy())
         joints.append(np.array(env.sim.agent_pos, dtype=np.float64))  # q_t, before the action is applied
+        objects.append(env.sim.object_qpos)  # as the demonstration's env_states: before the action
 
     episode = run_episode(policy, pre, post, env, seed, max_steps=max_steps, on_action=on_action)
     steps = sorted(plans)
@@ -208,6 +236,7 @@ def closed_loop(policy, pre, post, demo, task: str, seed: int, max_steps: int) -
             "success_by_400": episode.success and episode.steps <= 400, "action_l1": l1,
             "stage_lag": stage_lag(episode.rewards, demo.rewards),
             "pace_by_stage": pace_by_stage(np.stack(actions), np.stack(joints), episode.rewards, demo),
+            "goal_approach_by_stage": goal_approach_by_stage(np.stack(objects), episode.rewards),
             "plan_consistency": consistency, "plans": {t: post(plans[t]).numpy() for t in steps}}
 
 
@@ -283,6 +312,16 @@ def median_by_stage(per_seed: list[dict], field: str) -> dict:
     return {k: {arm: statistics.median(v) for arm, v in arms.items()} for k, arms in sorted(values.items())}
 
 
+def median_goal_approach(per_seed: list[dict | None]) -> dict | None:
+    """Per stage and field of `goal_approach_by_stage`, the median over the seeds at that stage."""
+    per_seed = [a for a in per_seed if a is not None]
+    if not per_seed:
+        return None
+    return {k: {field: statistics.median(a[k][field] for a in per_seed if k in a) for field in GOAL_FIELDS}
+            | {"episodes": sum(k in a for a in per_seed)}
+            for k in sorted({k for a in per_seed for k in a}, key=int)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", type=Path, required=True, help="a state-track pretrained_model folder")
@@ -310,7 +349,7 @@ def main() -> None:
         pauses = still_runs(demo.actions, RIGHT_ARM)
         long_pause = max(pauses, key=lambda r: r[1] - r[0]) if pauses else None
         row = {"seed": seed, "right_arm_pauses": pauses, "open_loop": open_loop(at_mu(policy, 1), pre, post, demo),
-               "mu": {}}
+               "demo_goal_approach_by_stage": goal_approach_by_stage(demo.env_states, demo.rewards), "mu": {}}
         change = np.asarray(row["open_loop"]["input_change"])
         if long_pause:
             inside = change[long_pause[0]:long_pause[1]]
@@ -331,6 +370,9 @@ def main() -> None:
                        "closed_loop_action_l1": statistics.mean(statistics.mean(r["action_l1"]) for r in runs),
                        "stage_lag_median": median_lags([r["stage_lag"] for r in runs])}
         summary[mu]["pace_by_stage_median"] = median_by_stage([r["pace_by_stage"] for r in runs], "ratio")
+        summary[mu]["goal_approach_by_stage_median"] = {
+            outcome: median_goal_approach([r["goal_approach_by_stage"] for r in runs if r["success_by_400"] == ok])
+            for outcome, ok in (("succeeded_by_400", True), ("failed_by_400", False))}
         if mu == "1":
             slopes = [r["departures"].get("planned_departure_slope") for r in runs]
             summary[mu]["planned_departure_slope_median"] = statistics.median(s for s in slopes if s is not None) \
@@ -342,6 +384,8 @@ def main() -> None:
     summary["open_loop_step_share_median"] = {arm: statistics.median(v) if v else None for arm, v in shares.items()}
     summary["open_loop_step_share_by_stage_median"] = median_by_stage(
         [r["open_loop"]["step_share_by_stage"] for r in per_seed], "median")
+    summary["demo_goal_approach_by_stage_median"] = median_goal_approach(
+        [r["demo_goal_approach_by_stage"] for r in per_seed])
     line = {"time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "machine": machine(),
             "cpu": cpu_key(machine_info()), "commit": commit(), "note": args.note,
             "command": "benchmarks/diagnose_replanning.py " + " ".join(sys.argv[1:]), "task": args.task,

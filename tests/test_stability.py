@@ -604,6 +604,7 @@ def test_diagnose_replanning_measures_pace_lag_and_the_ensembled_mode(trained, t
     for mode, run_ in seed["mu"].items():  # closed-loop pace: every executed step counted once, per stage reached
         assert sum(v["right"]["steps"] for v in run_["pace_by_stage"].values()) == run_["steps"]
         assert set(result["summary"][mode]["pace_by_stage_median"]) <= set(run_["pace_by_stage"])
+    assert seed["demo_goal_approach_by_stage"] is None  # Transfer Cube has one object: no goal to approach
     assert result["command"].startswith("benchmarks/diagnose_replanning.py --checkpoint")
 
 
@@ -633,3 +634,24 @@ def test_step_share_and_stage_lag_read_pace_and_delay():
     pace = diag.pace_by_stage(np.concatenate([half[:3], full[3:]]), joints, [0, 0, 0, 1], recorded)
     assert pace["0"]["right"] == {"ratio": pytest.approx(0.5), "steps": 3} and pace["0"]["left"]["ratio"] is None
     assert pace["1"]["right"] == {"ratio": None, "steps": 1}
+
+
+def test_goal_approach_reads_where_the_carried_object_is_over_its_goal():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("diagnose_replanning", "benchmarks/diagnose_replanning.py")
+    diag = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diag)
+    states = np.zeros((5, 14))  # cube (object 1) carried over a container (object 2) at the origin
+    states[:, 0] = [0.3, 0.2, 0.04, -0.01, 0.02]  # x offsets; y stays 0
+    states[:, 2] = [0.0, 0.1, 0.12, 0.08, 0.03]  # heights above the container
+    approach = diag.goal_approach_by_stage(states, [1, 2, 2, 2, 2, 3])  # the reward list may run longer
+    assert set(approach) == {"1", "2"} and approach["1"]["steps"] == 1
+    carry = approach["2"]
+    assert carry["steps"] == 4 and carry["over_goal_steps"] == 3
+    assert carry["xy_min"] == pytest.approx(0.01) and carry["dz_at_xy_min"] == pytest.approx(0.08)
+    assert carry["xy_last"] == pytest.approx(0.02) and carry["dz_last"] == pytest.approx(0.03)
+    assert diag.goal_approach_by_stage(states[:, :7], [1] * 5) is None  # one object: no goal
+    median = diag.median_goal_approach([approach, None, {"2": dict(carry, xy_min=0.03)}])
+    assert median["2"]["episodes"] == 2 and median["2"]["xy_min"] == pytest.approx(0.02)
+    assert median["1"]["episodes"] == 1 and diag.median_goal_approach([None]) is None

@@ -32,10 +32,11 @@ exp(-m i) over the last horizon's plans; key "1e"). Measured:
   mean step length |a - q| of its executed actions over the demonstration's mean step length at the
   same stage (`pace_by_stage`; 1: the expert's pace; no time alignment needed);
 - **where the carried object is against its goal** (the task's first object against its second:
-  the cube over the container, the red cube over the blue one, the peg over the socket), per reward
-  stage the episode is at: the closest horizontal offset (max over x and y) and the height above the
-  goal there, the steps spent over the goal (offset below `GOAL_XY`, the container's opening) and
-  the last step's offset and height (`goal_approach_by_stage`; for the demonstration too);
+  the cube over the container, the red cube over the blue one), per reward stage the episode is
+  at: the closest horizontal offset (max over x and y) and the height above the goal there, the
+  steps spent over the goal (offset below `GOAL_XY`, the container's opening) and the last step's
+  offset and height (`goal_approach_by_stage`; for the demonstration too). On Insertion the peg
+  enters the socket sideways, so there the horizontal offset mixes depth and misalignment;
 - **lag**: per reward stage, the closed-loop episode's first step at that stage minus the
   demonstration's (`stage_lag`; None where the episode never reached it);
 - **longer episodes**: success by 400 steps and by `--max-steps`;

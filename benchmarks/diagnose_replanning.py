@@ -31,12 +31,12 @@ exp(-m i) over the last horizon's plans; key "1e"). Measured:
 - **closed-loop pace**: along the policy's own episode, per reward stage it is at and per arm, the
   mean step length |a - q| of its executed actions over the demonstration's mean step length at the
   same stage (`pace_by_stage`; 1: the expert's pace; no time alignment needed);
-- **where the carried object is against its goal** (the task's first object against its second:
-  the cube over the container, the red cube over the blue one), per reward stage the episode is
-  at: the closest horizontal offset (max over x and y) and the height above the goal there, the
-  steps spent over the goal (offset below `GOAL_XY`, the container's opening) and the last step's
-  offset and height (`goal_approach_by_stage`; for the demonstration too). On Insertion the peg
-  enters the socket sideways, so there the horizontal offset mixes depth and misalignment;
+- **where the carried object is against its goal** (the task's first object against its second,
+  `GOALS`: the cube above the container's opening, the red cube above the blue one, the peg in the
+  socket's own frame, along its axis), per reward stage the episode is at: the closest lateral
+  offset across the goal's axis, the offset along it and (Insertion) the angle between peg and
+  socket there, the steps within the goal's lateral tolerance, and the stage's last offsets
+  (`goal_approach_by_stage`; for the demonstration too);
 - **lag**: per reward stage, the closed-loop episode's first step at that stage minus the
   demonstration's (`stage_lag`; None where the episode never reached it);
 - **longer episodes**: success by 400 steps and by `--max-steps`;
@@ -52,8 +52,10 @@ import datetime
 import json
 import statistics
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import torch
 from lerobot.envs.utils import preprocess_observation
@@ -75,8 +77,6 @@ STEP_MOVES = 2e-3  # rad: an expert step at least this long (per arm) counts in 
 STILL = 1e-4  # rad per step below which an arm counts as still
 MOVES = 0.02  # rad from the current command at which a planned arm counts as leaving
 TINY_STD = 1e-3
-GOAL_FIELDS = ("steps", "xy_min", "dz_at_xy_min", "over_goal_steps", "xy_last", "dz_last")
-GOAL_XY = 0.05  # m: horizontal offset under which the carried object is over its goal (CubeStorage._inside)
 
 
 def load(checkpoint: Path):
@@ -165,23 +165,60 @@ def pace_by_stage(actions: np.ndarray, joints: np.ndarray, stages, demo) -> dict
                 for arm in ARMS} for k, m in mine.items()}
 
 
-def goal_approach_by_stage(env_states: np.ndarray, stages) -> dict | None:
-    """Per reward stage the episode is at, where the first object is against the second (positions:
-    the first 3 of each free joint's 7 qpos): steps, closest horizontal offset, height there, steps over
-    the goal, and the stage's last offset and height (m). None for a one-object task."""
-    env_states = np.asarray(env_states)
-    if env_states.shape[1] < 14:
+@dataclass(frozen=True)
+class Goal:
+    """Where a task's first object goes against its second: along `axis` of `frame` ("world", or the
+    second object's own body frame), within `lateral` metres of it across that axis."""
+
+    frame: str
+    axis: int
+    lateral: float
+    tilt: bool = False  # also the angle between the two objects' x axes (a peg and its socket)
+
+
+GOALS = {
+    "CubeStorage-v0": Goal("world", 2, 0.05),  # down into the container's opening (CubeStorage._inside)
+    "StackCube-v0": Goal("world", 2, 0.02),  # down onto the blue cube (StackCube._stacked)
+    "Insertion-v0": Goal("body", 0, 0.008, tilt=True),  # along the socket's x: its inner half-width 0.018 less the peg's 0.01
+}
+GOAL_FIELDS = ("steps", "lateral_min", "along_at_lateral_min", "tilt_deg_at_lateral_min", "within_steps",
+               "lateral_last", "along_last")
+
+
+def rotations(quats: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) rotation matrices of MuJoCo (w, x, y, z) quaternions."""
+    out = np.empty((len(quats), 9))
+    for mat, quat in zip(out, quats):
+        mujoco.mju_quat2Mat(mat, quat)
+    return out.reshape(-1, 3, 3)
+
+
+def goal_approach_by_stage(env_states: np.ndarray, stages, goal: Goal | None) -> dict | None:
+    """Per reward stage the episode is at, where the first object is against the second (each free
+    joint's 7 qpos: position, quaternion): steps, the closest lateral offset (max over the two axes
+    across the goal's axis, m), the offset along the axis and the tilt there, the steps within the
+    goal's lateral tolerance, and the stage's last lateral and along offsets. None without a goal."""
+    if goal is None:
         return None
-    rel = env_states[:, 0:3] - env_states[:, 7:10]
-    xy = np.abs(rel[:, :2]).max(axis=1)
+    env_states = np.asarray(env_states)
+    offset = env_states[:, 0:3] - env_states[:, 7:10]
+    if goal.frame == "body":
+        offset = np.einsum("tji,tj->ti", rotations(env_states[:, 10:14]), offset)  # R^T (p - p_goal)
+    along, lateral = offset[:, goal.axis], np.abs(np.delete(offset, goal.axis, axis=1)).max(axis=1)
+    tilt = None
+    if goal.tilt:  # angle between the x axes, either end first
+        cos = np.einsum("ti,ti->t", rotations(env_states[:, 3:7])[:, :, 0], rotations(env_states[:, 10:14])[:, :, 0])
+        tilt = np.degrees(np.arccos(np.clip(np.abs(cos), 0.0, 1.0)))
     stages = np.asarray(stages)[: len(env_states)]
     out = {}
     for k in np.unique(stages):
         at = np.flatnonzero(stages == k)
-        closest, last = at[np.argmin(xy[at])], at[-1]
-        out[str(int(k))] = {"steps": int(at.size), "xy_min": float(xy[closest]), "dz_at_xy_min": float(rel[closest, 2]),
-                            "over_goal_steps": int((xy[at] < GOAL_XY).sum()),
-                            "xy_last": float(xy[last]), "dz_last": float(rel[last, 2])}
+        closest, last = at[np.argmin(lateral[at])], at[-1]
+        out[str(int(k))] = {"steps": int(at.size), "lateral_min": float(lateral[closest]),
+                            "along_at_lateral_min": float(along[closest]),
+                            "tilt_deg_at_lateral_min": None if tilt is None else float(tilt[closest]),
+                            "within_steps": int((lateral[at] < goal.lateral).sum()),
+                            "lateral_last": float(lateral[last]), "along_last": float(along[last])}
     return out
 
 
@@ -237,7 +274,7 @@ def closed_loop(policy, pre, post, demo, task: str, seed: int, max_steps: int) -
             "success_by_400": episode.success and episode.steps <= 400, "action_l1": l1,
             "stage_lag": stage_lag(episode.rewards, demo.rewards),
             "pace_by_stage": pace_by_stage(np.stack(actions), np.stack(joints), episode.rewards, demo),
-            "goal_approach_by_stage": goal_approach_by_stage(np.stack(objects), episode.rewards),
+            "goal_approach_by_stage": goal_approach_by_stage(np.stack(objects), episode.rewards, GOALS.get(task)),
             "plan_consistency": consistency, "plans": {t: post(plans[t]).numpy() for t in steps}}
 
 
@@ -318,7 +355,11 @@ def median_goal_approach(per_seed: list[dict | None]) -> dict | None:
     per_seed = [a for a in per_seed if a is not None]
     if not per_seed:
         return None
-    return {k: {field: statistics.median(a[k][field] for a in per_seed if k in a) for field in GOAL_FIELDS}
+    def median(values):
+        values = [v for v in values if v is not None]
+        return statistics.median(values) if values else None
+
+    return {k: {field: median(a[k][field] for a in per_seed if k in a) for field in GOAL_FIELDS}
             | {"episodes": sum(k in a for a in per_seed)}
             for k in sorted({k for a in per_seed for k in a}, key=int)}
 
@@ -350,7 +391,8 @@ def main() -> None:
         pauses = still_runs(demo.actions, RIGHT_ARM)
         long_pause = max(pauses, key=lambda r: r[1] - r[0]) if pauses else None
         row = {"seed": seed, "right_arm_pauses": pauses, "open_loop": open_loop(at_mu(policy, 1), pre, post, demo),
-               "demo_goal_approach_by_stage": goal_approach_by_stage(demo.env_states, demo.rewards), "mu": {}}
+               "demo_goal_approach_by_stage": goal_approach_by_stage(demo.env_states, demo.rewards, GOALS.get(args.task)),
+               "mu": {}}
         change = np.asarray(row["open_loop"]["input_change"])
         if long_pause:
             inside = change[long_pause[0]:long_pause[1]]

@@ -636,22 +636,36 @@ def test_step_share_and_stage_lag_read_pace_and_delay():
     assert pace["1"]["right"] == {"ratio": None, "steps": 1}
 
 
-def test_goal_approach_reads_where_the_carried_object_is_over_its_goal():
+def test_goal_approach_reads_where_the_carried_object_is_against_its_goal():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("diagnose_replanning", "benchmarks/diagnose_replanning.py")
     diag = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(diag)
     states = np.zeros((5, 14))  # cube (object 1) carried over a container (object 2) at the origin
+    states[:, 3] = states[:, 10] = 1.0  # identity quaternions
     states[:, 0] = [0.3, 0.2, 0.04, -0.01, 0.02]  # x offsets; y stays 0
     states[:, 2] = [0.0, 0.1, 0.12, 0.08, 0.03]  # heights above the container
-    approach = diag.goal_approach_by_stage(states, [1, 2, 2, 2, 2, 3])  # the reward list may run longer
+    storage = diag.GOALS["CubeStorage-v0"]
+    approach = diag.goal_approach_by_stage(states, [1, 2, 2, 2, 2, 3], storage)  # the reward list may run longer
     assert set(approach) == {"1", "2"} and approach["1"]["steps"] == 1
     carry = approach["2"]
-    assert carry["steps"] == 4 and carry["over_goal_steps"] == 3
-    assert carry["xy_min"] == pytest.approx(0.01) and carry["dz_at_xy_min"] == pytest.approx(0.08)
-    assert carry["xy_last"] == pytest.approx(0.02) and carry["dz_last"] == pytest.approx(0.03)
-    assert diag.goal_approach_by_stage(states[:, :7], [1] * 5) is None  # one object: no goal
-    median = diag.median_goal_approach([approach, None, {"2": dict(carry, xy_min=0.03)}])
-    assert median["2"]["episodes"] == 2 and median["2"]["xy_min"] == pytest.approx(0.02)
+    assert carry["steps"] == 4 and carry["within_steps"] == 3 and carry["tilt_deg_at_lateral_min"] is None
+    assert carry["lateral_min"] == pytest.approx(0.01) and carry["along_at_lateral_min"] == pytest.approx(0.08)
+    assert carry["lateral_last"] == pytest.approx(0.02) and carry["along_last"] == pytest.approx(0.03)
+    assert diag.goal_approach_by_stage(states, [1] * 5, diag.GOALS.get("TransferCube-v0")) is None
+    median = diag.median_goal_approach([approach, None, {"2": dict(carry, lateral_min=0.03)}])
+    assert median["2"]["episodes"] == 2 and median["2"]["lateral_min"] == pytest.approx(0.02)
     assert median["1"]["episodes"] == 1 and diag.median_goal_approach([None]) is None
+    # Insertion: the peg in the socket's frame. The socket turned 90 degrees about z (its axis along world y),
+    # the peg 5 cm along that axis and 3 mm above it; turned like the socket (no tilt), then not turned (90).
+    turn = [np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]
+    peg = np.zeros((2, 14))
+    peg[:, 10:14] = turn
+    peg[0, 3:7], peg[1, 3:7] = turn, [1.0, 0.0, 0.0, 0.0]
+    peg[:, 0:3] = [0.0, 0.05, 0.003]
+    inserting = diag.goal_approach_by_stage(peg, [3, 4], diag.GOALS["Insertion-v0"])
+    assert inserting["3"]["along_at_lateral_min"] == pytest.approx(0.05)
+    assert inserting["3"]["lateral_min"] == pytest.approx(0.003) and inserting["3"]["within_steps"] == 1
+    assert inserting["3"]["tilt_deg_at_lateral_min"] == pytest.approx(0.0, abs=1e-6)
+    assert inserting["4"]["tilt_deg_at_lateral_min"] == pytest.approx(90.0)

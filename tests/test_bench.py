@@ -86,7 +86,11 @@ def test_grids_cover_the_issue_and_share_cells_once():
     pooled = grid("camera-ablations")  # image-token pooling, ablated for success
     assert {(c.task, c.policy) for c in pooled} == {(t, "viper-pool2") for t in ("TransferCube-v0", "Insertion-v0")}
     assert set(pooled) <= set(everything) and all(c.marks == (30, 60) for c in pooled)
-    assert pooled[0].train_flags()[:2] == [*POLICIES["viper"].flags["camera"], "--policy.image_token_pool=2"]
+    viper_camera = POLICIES["viper"].flags["camera"]
+    assert pooled[0].train_flags()[: len(viper_camera) + 1] == [*viper_camera, "--policy.image_token_pool=2"]
+    for policy in ("viper", "viper-actions-only", "viper-cosine"):  # the paper's mode, whatever the preset's default
+        for track in POLICIES[policy].flags:
+            assert set(grid_mod.PAPER_MODE) <= set(Cell("TransferCube-v0", policy, track).train_flags())
     with pytest.raises(ValueError, match="Unknown grid 'nope'"):
         grid("nope")
 

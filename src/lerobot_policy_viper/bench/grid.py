@@ -74,8 +74,12 @@ class PolicySpec:
 
 COMMON = ("--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=2",
           "--log_freq=50")
-_VIPER = {"state": (f"--config_path={CONFIGS / 'viper_cpu_state.json'}", "--policy.scheduler=constant_with_warmup"),
-          "camera": (f"--config_path={CONFIGS / 'viper_cpu_pixels.json'}",)}
+# viper-bench's Viper executes the paper's mode (mu = 1, no ensembling) whatever a preset's default is, so that
+# its cells stay comparable across preset changes; the other execution modes are the REPLANNING variants.
+PAPER_MODE = ("--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=null")
+_VIPER = {"state": (f"--config_path={CONFIGS / 'viper_cpu_state.json'}", "--policy.scheduler=constant_with_warmup",
+                    *PAPER_MODE),
+          "camera": (f"--config_path={CONFIGS / 'viper_cpu_pixels.json'}", *PAPER_MODE)}
 # ACT and DP at the CPU sizes of `bench.sizes` (Viper's are in its presets, checked against them).
 _ACT = ("--policy.type=act", *sizes.flags(sizes.ACT), "--policy.optimizer_lr=1e-4",
         "--policy.optimizer_lr_backbone=1e-4", "--seed=1000")

@@ -334,7 +334,7 @@ def longer_section(rows: list[dict], dest: Path) -> list[str]:
              f"Cells trained for {budgets} minutes with checkpoints every "
              f"{TRACKS['state'].save_min:g} minutes; the checkpoint nearest each mark is evaluated on the same 50 "
              "held-out seeds. Viper is one trained model per task and seed, executed at mu = 1 (viper, the "
-             "presets' mode), 5 (viper-mu5) and 50 (viper-chunked), and at mu = 1 with ACT's temporal ensembling "
+             "paper's mode), 5 (viper-mu5) and 50 (viper-chunked), and at mu = 1 with ACT's temporal ensembling "
              "(viper-ensemble); ACT chunked, at mu = 1 and with temporal "
              "ensembling. Learning rates are constant after warm-up, so a 20-minute checkpoint is what a "
              "20-minute run gives. A verdict names the two cells' speed probes where they differ by "

@@ -13,6 +13,7 @@ from lerobot_policy_viper.bench import probe as probe_mod
 from lerobot_policy_viper.bench.cli import main, timing
 from lerobot_policy_viper.bench.grid import _ACT, POLICIES, Cell, PolicySpec, Track, grid
 from lerobot_policy_viper.bench.machine import ISA_FLAGS, cpu_key, machine, machine_info
+from lerobot_policy_viper.bench import report as report_mod
 from lerobot_policy_viper.bench.report import write_report
 from lerobot_policy_viper.bench.runner import (Training, best_lrs, checkpoint_curve, evaluate, finished_cells,
                                                measured_eval_min, read_jsonl, record, run_cell, script_version,
@@ -254,6 +255,41 @@ def test_report_puts_the_longer_budget_in_its_own_section(tmp_path):
             "Viper worse (different CPUs: CPU B [2/2] avx512f / CPU A [1/1] avx2).") in longer
     assert (tmp_path / "out" / "longer_StackCube-v0.png").read_bytes()[:4] == b"\x89PNG"
     assert "![longer_StackCube-v0](longer_StackCube-v0.png)" in longer
+
+
+def test_the_goal_section_judges_the_presets_default_mode_against_acts_best(tmp_path):
+    """Per task, the preset's mode (here the pinned paper mode, `viper`) at its first mark >= 90% within
+    120 minutes of the longest run, against ACT's best mode at that mark of the same budget."""
+    rows = [_row("TransferCube-v0", "viper", 100), _row("TransferCube-v0", "act", 26, mode="ensemble"),
+            _row("StackCube-v0", "viper", 78), _longer("StackCube-v0", "viper", (88, 100, 98)),
+            _longer("StackCube-v0", "act", (0, 0, 10), "ensemble"), _longer("StackCube-v0", "viper-chunked", (96, 96, 96), "mu50"),
+            _longer("CubeStorage-v0", "viper", (8, 68, 92)), _longer("CubeStorage-v0", "act", (2, 2, 90), "chunk"),
+            _row("Insertion-v0", "viper", 32), _longer("Insertion-v0", "viper", (40, 92, 96))]
+    for r in rows:
+        r["script_version"] = SCRIPT_VERSIONS[r["task"]]
+    results = tmp_path / "results.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    goal = write_report(results, tmp_path / "out").read_text().split("## Goal: Viper at the CPU preset's default mode")[1]
+    assert "`configs/viper_cpu_state.json` executes the mode of viper-bench's viper (default) cells." in goal
+    assert ("- TransferCube-v0, seed 0 (20-minute run): met, viper (default) 100% [93, 100] at 20 min against ACT's "
+            "best (ensemble) 26% [16, 40]: Viper better.") in goal
+    assert "- StackCube-v0, seed 0 (120-minute run): not met, viper (default) 88% [76, 94] at 20 min" not in goal
+    assert "- StackCube-v0, seed 0 (120-minute run): met, viper (default) 100% [93, 100] at 60 min" in goal
+    assert ("- CubeStorage-v0, seed 0 (120-minute run): not met, viper (default) 92% [81, 97] at 120 min against "
+            "ACT's best (chunk) 90% [79, 96]: no measurable difference.") in goal
+    assert "- Insertion-v0, seed 0 (120-minute run): open, viper (default) 92% [81, 97] at 60 min; no ACT cell" in goal
+    # Another default mode in the preset picks that mode's cells; a mode viper-bench never evaluates is refused.
+    preset = tmp_path / "preset.json"
+    preset.write_text(json.dumps({"policy": {"n_action_steps": 50}}))
+    assert report_mod.preset_mode(preset) == ("viper-chunked", "mu50")
+    assert "- StackCube-v0, seed 0 (120-minute run): met, viper-chunked (mu50) 96% [86, 99] at 20 min" in "\n".join(
+        report_mod.goal_section([r for r in rows], preset))
+    preset.write_text(json.dumps({"policy": {"n_action_steps": 1, "temporal_ensemble_coeff": 0.01}}))
+    assert report_mod.preset_mode(preset) == ("viper-ensemble", "ensemble")
+    assert "- TransferCube-v0: open, no viper-ensemble cell." in report_mod.goal_section(rows, preset)
+    preset.write_text(json.dumps({"policy": {"n_action_steps": 7}}))
+    with pytest.raises(ValueError, match="n_action_steps=7, temporal_ensemble_coeff=None is no mode"):
+        report_mod.preset_mode(preset)
 
 
 def test_a_comparison_says_when_its_cells_trained_on_different_cpus(tmp_path):

@@ -12,8 +12,9 @@ from collections import defaultdict
 from pathlib import Path
 
 from ..tasks.tasks import TASKS, get_task
-from .grid import (ABLATIONS, ATTRIBUTION, BASELINES, CAMERA_ABLATIONS, COMMON, CONFIGS, POLICIES, REPLANNING,
-                   TRACKS)
+from ..configuration_viper import ViperConfig
+from .grid import (ABLATIONS, ATTRIBUTION, BASELINES, CAMERA_ABLATIONS, COMMON, CONFIGS, PAPER_MODE, POLICIES,
+                   REPLANNING, TRACKS)
 from .runner import is_current, read_jsonl
 from .stats import overlap
 
@@ -372,6 +373,72 @@ def longer_section(rows: list[dict], dest: Path) -> list[str]:
     return lines
 
 
+GOAL_PCT = 90  # issue 33's goal: Viper at the state preset's default mode >= 90% within GOAL_BUDGET_MIN
+GOAL_BUDGET_MIN = 120  # minutes of training, on each task, and ahead of ACT's best mode at that mark
+STATE_PRESET = CONFIGS / "viper_cpu_state.json"
+
+
+def _execution(flags) -> tuple[int, float | None]:
+    """(mu, temporal-ensembling coefficient or None) that `--policy.*` flags set (1, None unset)."""
+    values = dict(f.removeprefix("--policy.").split("=", 1) for f in flags)
+    coeff = values.get("temporal_ensemble_coeff", "null")
+    return int(values.get("n_action_steps", 1)), None if coeff == "null" else float(coeff)
+
+
+def preset_mode(preset: Path = STATE_PRESET) -> tuple[str, str]:
+    """(viper-bench policy, mode) whose cells execute the preset's default mode: viper (the pinned
+    paper mode) or one of the re-planning variants."""
+    policy = json.loads(preset.read_text())["policy"]
+    mine = (policy.get("n_action_steps", ViperConfig.n_action_steps),
+            policy.get("temporal_ensemble_coeff", ViperConfig.temporal_ensemble_coeff))
+    known = {_execution(PAPER_MODE): ("viper", "default")} | {
+        _execution(flags): (name, mode) for name in REPLANNING for mode, flags in POLICIES[name].eval_modes.items()}
+    if mine not in known:
+        raise ValueError(f"{preset.name}: n_action_steps={mine[0]}, temporal_ensemble_coeff={mine[1]} is no mode "
+                         f"viper-bench evaluates; known (mu, coefficient): {sorted(known, key=str)}")
+    return known[mine]
+
+
+def goal_section(rows: list[dict], preset: Path = STATE_PRESET) -> list[str]:
+    """Per task and training seed, the goal: Viper at the preset's default mode >= GOAL_PCT% at a mark
+    within GOAL_BUDGET_MIN minutes, ahead of ACT's best mode at that mark (Wilson intervals apart).
+    Each task's longest state-track run of that policy counts, with the ACT cell of the same budget."""
+    policy, mode = preset_mode(preset)
+    state = [r for r in rows if r["track"] == "state" and r["lr"] is None and r["budget_min"] <= GOAL_BUDGET_MIN]
+    lines = ["## Goal: Viper at the CPU preset's default mode", "",
+             f"`configs/{preset.name}` executes the mode of viper-bench's {policy} ({mode}) cells. Goal: at least "
+             f"{GOAL_PCT}% on the 50 held-out seeds at a mark within {GOAL_BUDGET_MIN} minutes of training, and "
+             "ahead of ACT's best mode at that mark, on every task (each task's longest run of that policy, "
+             "against the ACT cell of the same budget and seed).", ""]
+    for task in TASKS:
+        runs = [r for r in state if r["task"] == task and r["policy"] == policy]
+        if not runs:
+            lines.append(f"- {task}: open, no {policy} cell.")
+        for seed in sorted({r["seed"] for r in runs}):
+            budget = max(r["budget_min"] for r in runs if r["seed"] == seed)
+            here = [r for r in state if r["task"] == task and r["seed"] == seed and r["budget_min"] == budget]
+            viper = [(r, e) for r in here if r["policy"] == policy for e in r["evals"] if e["mode"] == mode]
+            act = [(r, m) for r in here if r["policy"] == "act" for m in {e["mode"] for e in r["evals"]}]
+            head = f"- {task}, seed {seed} ({budget:g}-minute run)"
+            reached = [(r, e) for r, e in viper if e["success_pct"] >= GOAL_PCT]
+            if not reached:
+                r, e = max(viper, key=lambda p: p[1]["success_pct"])
+                lines.append(f"{head}: not met, {policy} ({mode}) at most {e['success_pct']:.0f}% "
+                             f"({e['mark_min']:g} min).")
+                continue
+            vr, ve = min(reached, key=lambda p: p[1]["mark_min"])
+            found = f"{policy} ({mode}) {_cell_text(ve)} at {ve['mark_min']:g} min"
+            best = _best(act, ve["mark_min"])
+            if best is None:
+                lines.append(f"{head}: open, {found}; no ACT cell evaluated at that mark.")
+                continue
+            ar, am, ae = best
+            v = verdict("Viper", ve, ae)
+            lines.append(f"{head}: {'met' if v == 'Viper better' else 'not met'}, {found} against ACT's best ({am}) "
+                         f"{_cell_text(ae)}: {v}{same_cpu_note(vr, ar)}.")
+    return [*lines, ""]
+
+
 def write_report(results: Path, dest: Path) -> Path:
     """report.md and the PNGs in `dest`, from `results` and the timing files beside it (if any)."""
     if not results.is_file():
@@ -408,6 +475,7 @@ def write_report(results: Path, dest: Path) -> Path:
                   "(viper-ensemble).", "", table(rows, "state", policies, timing), "",
                   *comparisons(rows, "state", REPLANNING), "", *stages(rows, "state", policies)]
     parts += longer_section([r for r in current if is_longer(r)], dest)
+    parts += goal_section(current)
     if superseded:
         parts += superseded_section([r for r in superseded if not is_longer(r)], timing)
     parts += speed_section(current, read_jsonl(results.parent / "probes.jsonl"))

@@ -323,6 +323,21 @@ def test_a_longer_budget_verdict_names_a_days_speed_on_the_same_cpu_model(tmp_pa
             "Viper better.") in longer
 
 
+def test_a_probe_marked_contended_names_no_days_speed(tmp_path):
+    """A probe timed beside other work reads the load: the verdicts ignore it and the speed table says why."""
+    viper, pooled = _row("Insertion-v0", "viper", 4, track="camera"), _row("Insertion-v0", "viper-pool2", 10, track="camera")
+    viper["probe_s"], pooled["probe_s"] = 0.289, 1.418
+    assert "viper's day 4.91x faster" in report_mod.same_cpu_note(viper, pooled)
+    pooled["probe_contended"] = "timed beside a report regeneration; a standalone probe just before read 0.371 s"
+    assert report_mod.same_cpu_note(viper, pooled) == ""
+    results = tmp_path / "results.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in (viper, pooled)))
+    report = write_report(results, tmp_path / "out").read_text()
+    assert "Viper 4% vs viper-pool2 (default) 10%: no measurable difference." in report
+    assert "| Insertion-v0/camera/viper-pool2/seed0 | CPU A [1/1] avx2 | 1.418 (contended*) | 0.60 |" in report
+    assert "*: Insertion-v0/camera/viper-pool2/seed0: timed beside a report regeneration; a standalone" in report
+
+
 def test_timing_refuses_results_whose_models_are_not_on_disk(tmp_path, capsys):
     results = tmp_path / "results.jsonl"
     results.write_text(json.dumps(_row("TransferCube-v0", "viper", 88)) + "\n")

@@ -104,6 +104,12 @@ def cpu_of(row: dict) -> tuple[str | None, bool]:
 PROBE_SPREAD = 1.15  # probes this far apart or more (ratio) are a different day's speed, worth saying
 
 
+def day_probe(row: dict) -> float | None:
+    """The row's speed probe, None where the row marks it as timed beside other work (`probe_contended`:
+    why), since a contended probe reads the load, not the day's speed."""
+    return None if row.get("probe_contended") else row.get("probe_s")
+
+
 def same_cpu_note(a: dict, b: dict) -> str:
     """"" when both rows trained on one recorded CPU model at about one speed; otherwise what is known
     of the two: different or unrecorded CPU models, or (same model) speed probes `PROBE_SPREAD` apart,
@@ -114,7 +120,7 @@ def same_cpu_note(a: dict, b: dict) -> str:
     if ca != cb:
         return f" (different CPUs: {ca} / {cb}{', inferred' if ia or ib else ''})"
     same = "same CPU, inferred" if ia or ib else "same CPU model"
-    pa, pb = a.get("probe_s"), b.get("probe_s")
+    pa, pb = day_probe(a), day_probe(b)
     if pa and pb and max(pa, pb) / min(pa, pb) >= PROBE_SPREAD:
         faster = a["policy"] if pa < pb else b["policy"]
         return f" ({same}, probes {pa:.3f} / {pb:.3f} s: {faster}'s day {max(pa, pb) / min(pa, pb):.2f}x faster)"
@@ -234,9 +240,13 @@ def speed_section(rows: list[dict], probes: list[dict]) -> list[str]:
             steps = r.get("probe_steps") or {}
             ratio = (f"{steps['viper_camera_step_s']:.2f} / {steps['act_camera_step_s']:.2f} s"
                      if "act_camera_step_s" in steps else "-")
+            contended = " (contended*)" if r.get("probe_contended") else ""
             lines.append(f"| {r['cell']} | {cpu or 'not recorded'}{' (inferred)' if inferred else ''} | "
-                         f"{r['probe_s']:.3f} | {r['s_per_step']:.2f} | {r['s_per_step'] / r['probe_s']:.1f} | {ratio} |")
+                         f"{r['probe_s']:.3f}{contended} | {r['s_per_step']:.2f} | "
+                         f"{r['s_per_step'] / r['probe_s']:.1f} | {ratio} |")
         lines.append("")
+        lines += [f"*: {r['cell']}: {r['probe_contended']}" for r in cells if r.get("probe_contended")]
+        lines += [""] if any(r.get("probe_contended") for r in cells) else []
     if probes:
         lines += ["| time (UTC) | CPU | probe s | Viper / ACT camera step s | what else shared the machine |",
                   "|---|---|---|---|---|"]

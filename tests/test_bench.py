@@ -292,6 +292,28 @@ def test_the_goal_section_judges_the_presets_default_mode_against_acts_best(tmp_
         report_mod.preset_mode(preset)
 
 
+def test_report_shows_the_camera_curves_with_each_runs_cpu_and_probe(tmp_path):
+    results = tmp_path / "results.jsonl"
+    results.write_text(json.dumps(_row("TransferCube-v0", "viper", 88)) + "\n")
+    curves = tmp_path / "camera_curve"
+    (curves / "cpu_b").mkdir(parents=True)
+    (curves / "cpu_b" / "README.md").write_text("# runs on CPU B\n")
+    probe = {"resnet18_s": 0.2075, "viper_camera_step_s": 1.2552, "act_camera_step_s": 0.4066}
+    points = [{"policy": "viper_cos", "seed": 1000, "run": 1, "mark_min": m, "train_min": t, "success_pct": 2.0 * k,
+               "wilson95_pct": list(wilson(k, 50)), "train_cpu": "CPU B [2/2] avx512f", "train_probe_s": probe}
+              for m, t, k in ((10, 8.5, 15), (20, 20.9, 46))]
+    points.append({"policy": "act", "mark_min": 20, "train_min": 19.1, "success_pct": 66.0, "wilson95_pct": [52.2, 77.6]})
+    (curves / "cpu_b" / "results.jsonl").write_text("".join(json.dumps(p) + "\n" for p in points))
+    report = write_report(results, tmp_path / "out", curves).read_text()
+    section = report.split("## Camera curves, Transfer Cube")[1].split("\n## ")[0]
+    assert "### [cpu_b](../camera_curve/cpu_b/README.md)" in section
+    assert "| policy | seed | run | CPU | probe s | 10 min | 20 min |" in section
+    assert ("| viper_cos | 1000 | 1 | CPU B [2/2] avx512f | 0.207 / 1.255 / 0.407 | 30% [19, 44] (8.5) | "
+            "92% [81, 97] (20.9) |") in section
+    assert "| act | - | 1 | not recorded | - | - | 66% [52, 78] (19.1) |" in section
+    assert "## Camera curves" not in write_report(results, tmp_path / "out").read_text()  # only when given
+
+
 def test_a_comparison_says_when_its_cells_trained_on_different_cpus(tmp_path):
     results = tmp_path / "results.jsonl"
     viper = _row("TransferCube-v0", "viper", 88, cpu=None)

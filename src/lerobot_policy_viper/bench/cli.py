@@ -114,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     pr.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     rep = sub.add_parser("report", help="tables and plots from the results file")
     rep.add_argument("--dest", type=Path, default=Path("benchmarks/results/bench"))
+    rep.add_argument("--camera-curves", type=Path, default=Path("benchmarks/results/camera_curve"),
+                     help="the camera curves' results (benchmarks/camera_curve.py), shown where the folder exists")
     for p in (r, t, c, pr, rep):
         p.add_argument("--out", type=Path, default=Path("outputs/bench"), help="data, checkpoints, eval logs")
         p.add_argument("--results", type=Path, default=Path("benchmarks/results/bench/results.jsonl"),
@@ -159,7 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             from .report import write_report
 
-            print(f"wrote {write_report(results, args.dest)}")
+            curves = args.camera_curves if args.camera_curves.is_dir() else None
+            print(f"wrote {write_report(results, args.dest, curves)}")
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"viper-bench: error: {e}", file=sys.stderr)
         return 2

@@ -8,6 +8,7 @@ reached each reward stage) and a success-versus-training-time PNG.
 """
 
 import json
+import os
 from collections import defaultdict
 from pathlib import Path
 
@@ -383,6 +384,45 @@ def longer_section(rows: list[dict], dest: Path) -> list[str]:
     return lines
 
 
+def _probe_text(probe) -> str:
+    if isinstance(probe, dict):
+        return " / ".join(f"{probe[k]:.3f}" for k in ("resnet18_s", "viper_camera_step_s", "act_camera_step_s") if k in probe)
+    return "-" if probe is None else f"{probe:.3f}"
+
+
+def camera_curve_section(root: Path, dest: Path) -> list[str]:
+    """The camera curves (`benchmarks/camera_curve.py`, Transfer Cube): per run folder under `root`
+    (one CPU model each), every policy and training seed's success at each mark, with the CPU it
+    trained on and the speed probe at its start."""
+    folders = sorted(p.parent for p in root.rglob("results.jsonl"))
+    if not folders:
+        return []
+    lines = ["## Camera curves, Transfer Cube", "",
+             "From `benchmarks/camera_curve.py`: Viper and ACT on one camera dataset (50 scripted demos, 96x128 top "
+             "camera + joints), checkpoints evaluated on the 50 held-out seeds; success at each mark, minutes of "
+             "training in brackets. Each folder's README says how its runs ran, their schedules and what else shared "
+             "the machine; compare rows within a folder. Probe: a ResNet-18 step / one Viper / one ACT camera "
+             "training step, seconds, as the run started.", ""]
+    for folder in folders:
+        points = read_jsonl(folder / "results.jsonl")
+        marks = sorted({p["mark_min"] for p in points})
+        runs = defaultdict(dict)
+        for p in points:
+            runs[(p["policy"], p.get("seed"), p.get("run") or 1)][p["mark_min"]] = p
+        readme = folder / "README.md"
+        name = folder.name if folder != root else f"{root.name} (first runs)"
+        link = f"[{name}]({os.path.relpath(readme, dest)})" if readme.is_file() else name
+        lines += [f"### {link}", "", "| policy | seed | run | CPU | probe s | " + " | ".join(f"{m:g} min" for m in marks) + " |",
+                  "|---|---|---|---|---|" + "---|" * len(marks)]
+        for (policy, seed, run), by_mark in sorted(runs.items(), key=lambda kv: (kv[0][0], kv[0][1] or 0, kv[0][2])):
+            first = next(iter(by_mark.values()))
+            cells = [f"{_cell_text(by_mark[m])} ({by_mark[m]['train_min']:g})" if m in by_mark else "-" for m in marks]
+            lines.append(f"| {policy} | {'-' if seed is None else seed} | {run} | {first.get('train_cpu') or 'not recorded'} | "
+                         f"{_probe_text(first.get('train_probe_s'))} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
 GOAL_PCT = 90  # issue 33's goal: Viper at the state preset's default mode >= 90% within GOAL_BUDGET_MIN
 GOAL_BUDGET_MIN = 120  # minutes of training, on each task, and ahead of ACT's best mode at that mark
 STATE_PRESET = CONFIGS / "viper_cpu_state.json"
@@ -449,8 +489,9 @@ def goal_section(rows: list[dict], preset: Path = STATE_PRESET) -> list[str]:
     return [*lines, ""]
 
 
-def write_report(results: Path, dest: Path) -> Path:
-    """report.md and the PNGs in `dest`, from `results` and the timing files beside it (if any)."""
+def write_report(results: Path, dest: Path, camera_curves: Path | None = None) -> Path:
+    """report.md and the PNGs in `dest`, from `results` and the timing files beside it (if any), with
+    the camera curves' results under `camera_curves` (if given)."""
     if not results.is_file():
         raise FileNotFoundError(f"no results file {results}: run `viper-bench run` first")
     every = read_jsonl(results)
@@ -470,6 +511,8 @@ def write_report(results: Path, dest: Path) -> Path:
             reached = stages(rows, track)
             if reached:
                 parts += [f"### How far the episodes got, {track} track", "", *reached]
+    if camera_curves is not None:
+        parts += camera_curve_section(camera_curves, dest)
     for title, track, references, variants in (
             ("Table II layout (ablations), state track", "state", ("viper",), ABLATIONS),
             ("Attribution (each ingredient switched alone), state track", "state", ("viper", "act"), ATTRIBUTION),

@@ -96,6 +96,20 @@ def test_grids_cover_the_issue_and_share_cells_once():
         grid("nope")
 
 
+def test_the_paper_mode_flags_override_a_presets_default_mode(tmp_path):
+    """lerobot-train's own config parser reads viper-bench's flags over a preset that ensembles: mu = 1, none."""
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
+
+    preset = json.loads((grid_mod.CONFIGS / "viper_cpu_state.json").read_text())
+    preset["policy"].update(n_action_steps=1, temporal_ensemble_coeff=0.01)
+    (tmp_path / "ensembling.json").write_text(json.dumps(preset))
+    plain = draccus.parse(TrainPipelineConfig, config_path=tmp_path / "ensembling.json", args=[])
+    assert plain.policy.temporal_ensemble_coeff == 0.01
+    pinned = draccus.parse(TrainPipelineConfig, config_path=tmp_path / "ensembling.json", args=list(grid_mod.PAPER_MODE))
+    assert pinned.policy.n_action_steps == 1 and pinned.policy.temporal_ensemble_coeff is None
+
+
 def test_the_longer_grid_evaluates_one_viper_model_per_seed_at_three_marks_and_two_seeds_on_stack():
     longer = grid("longer")
     assert all(c.budget == 120 and c.marks == (20, 60, 120) for c in longer) and set(longer) <= set(grid("all"))

@@ -452,7 +452,10 @@ def preset_mode(preset: Path = STATE_PRESET) -> tuple[str, str]:
 def goal_section(rows: list[dict], preset: Path = STATE_PRESET) -> list[str]:
     """Per task and training seed, the goal: Viper at the preset's default mode >= GOAL_PCT% at a mark
     within GOAL_BUDGET_MIN minutes, ahead of ACT's best mode at that mark (Wilson intervals apart).
-    Each task's longest state-track run of that policy counts, with the ACT cell of the same budget."""
+    Each task's longest state-track run of that policy counts, with the ACT cell of the same budget.
+    Only with the longer-budget study's cells (nothing before they exist)."""
+    if not any(is_longer(r) for r in rows):
+        return []
     policy, mode = preset_mode(preset)
     state = [r for r in rows if r["track"] == "state" and r["lr"] is None and r["budget_min"] <= GOAL_BUDGET_MIN]
     lines = ["## Goal: Viper at the CPU preset's default mode", "",

@@ -202,12 +202,13 @@ def goal_approach_by_stage(env_states: np.ndarray, stages, goal: Goal | None) ->
         return None
     env_states = np.asarray(env_states)
     offset = env_states[:, 0:3] - env_states[:, 7:10]
+    goal_frame = rotations(env_states[:, 10:14]) if goal.frame == "body" or goal.tilt else None
     if goal.frame == "body":
-        offset = np.einsum("tji,tj->ti", rotations(env_states[:, 10:14]), offset)  # R^T (p - p_goal)
+        offset = np.einsum("tji,tj->ti", goal_frame, offset)  # R^T (p - p_goal)
     along, lateral = offset[:, goal.axis], np.abs(np.delete(offset, goal.axis, axis=1)).max(axis=1)
     tilt = None
     if goal.tilt:  # angle between the x axes, either end first
-        cos = np.einsum("ti,ti->t", rotations(env_states[:, 3:7])[:, :, 0], rotations(env_states[:, 10:14])[:, :, 0])
+        cos = np.einsum("ti,ti->t", rotations(env_states[:, 3:7])[:, :, 0], goal_frame[:, :, 0])
         tilt = np.degrees(np.arccos(np.clip(np.abs(cos), 0.0, 1.0)))
     stages = np.asarray(stages)[: len(env_states)]
     out = {}

@@ -246,8 +246,8 @@ def speed_section(rows: list[dict], probes: list[dict]) -> list[str]:
                          f"{r['probe_s']:.3f}{contended} | {r['s_per_step']:.2f} | "
                          f"{r['s_per_step'] / r['probe_s']:.1f} | {ratio} |")
         lines.append("")
-        lines += [f"*: {r['cell']}: {r['probe_contended']}" for r in cells if r.get("probe_contended")]
-        lines += [""] if any(r.get("probe_contended") for r in cells) else []
+        footnotes = [f"*: {r['cell']}: {r['probe_contended']}" for r in cells if r.get("probe_contended")]
+        lines += [*footnotes, ""] if footnotes else []
     if probes:
         lines += ["| time (UTC) | CPU | probe s | Viper / ACT camera step s | what else shared the machine |",
                   "|---|---|---|---|---|"]
@@ -364,8 +364,8 @@ def longer_section(rows: list[dict], dest: Path) -> list[str]:
                              if m in by_mark else "-" for m in marks]
                     lines.append(f"| {task} | {seed} | {r['policy']} ({mode}) | {cpu_of(r)[0] or 'not recorded'} | "
                                  + " | ".join(cells) + " |")
-            viper = [(r, m) for r in here if r["policy"].startswith("viper") for m in {e["mode"] for e in r["evals"]}]
-            act = [(r, m) for r in here if r["policy"] == "act" for m in {e["mode"] for e in r["evals"]}]
+            viper = [(r, m) for r in here if r["policy"].startswith("viper") for m in sorted({e["mode"] for e in r["evals"]})]
+            act = [(r, m) for r in here if r["policy"] == "act" for m in sorted({e["mode"] for e in r["evals"]})]
             for mark in marks:
                 v, a = _best(viper, mark), _best(act, mark)
                 if v is None or a is None:
@@ -471,7 +471,7 @@ def goal_section(rows: list[dict], preset: Path = STATE_PRESET) -> list[str]:
             budget = max(r["budget_min"] for r in runs if r["seed"] == seed)
             here = [r for r in state if r["task"] == task and r["seed"] == seed and r["budget_min"] == budget]
             viper = [(r, e) for r in here if r["policy"] == policy for e in r["evals"] if e["mode"] == mode]
-            act = [(r, m) for r in here if r["policy"] == "act" for m in {e["mode"] for e in r["evals"]}]
+            act = [(r, m) for r in here if r["policy"] == "act" for m in sorted({e["mode"] for e in r["evals"]})]
             head = f"- {task}, seed {seed} ({budget:g}-minute run)"
             reached = [(r, e) for r, e in viper if e["success_pct"] >= GOAL_PCT]
             if not reached:

@@ -110,6 +110,20 @@ def test_the_paper_mode_flags_override_a_presets_default_mode(tmp_path):
     assert pinned.policy.n_action_steps == 1 and pinned.policy.temporal_ensemble_coeff is None
 
 
+@pytest.mark.parametrize("track", ["state", "camera"])
+def test_every_viper_cell_trains_at_a_constant_learning_rate_over_its_preset(track):
+    """The camera preset anneals by a cosine over `--steps`; a bench cell's checkpoint at a mark must be what that
+    much training at the preset's learning rate gives, so lerobot-train parses the cell's flags to a constant rate."""
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
+
+    flags = POLICIES["viper"].flags[track]
+    preset = next(f.split("=", 1)[1] for f in flags if f.startswith("--config_path="))
+    parsed = draccus.parse(TrainPipelineConfig, config_path=preset, args=[f for f in flags if not f.startswith("--config_path=")])
+    assert parsed.policy.scheduler == "constant_with_warmup"
+    assert parsed.policy.optimizer_lr == json.loads(Path(preset).read_text())["policy"]["optimizer_lr"]
+
+
 def test_the_longer_grid_evaluates_one_viper_model_per_seed_at_three_marks_and_two_seeds_on_stack():
     longer = grid("longer")
     assert all(c.budget == 120 and c.marks == (20, 60, 120) for c in longer) and set(longer) <= set(grid("all"))

@@ -77,9 +77,12 @@ COMMON = ("--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=f
 # viper-bench's Viper executes the paper's mode (mu = 1, no ensembling) whatever a preset's default is, so that
 # its cells stay comparable across preset changes; the other execution modes are the REPLANNING variants.
 PAPER_MODE = ("--policy.n_action_steps=1", "--policy.temporal_ensemble_coeff=null")
-_VIPER = {"state": (f"--config_path={CONFIGS / 'viper_cpu_state.json'}", "--policy.scheduler=constant_with_warmup",
-                    *PAPER_MODE),
-          "camera": (f"--config_path={CONFIGS / 'viper_cpu_pixels.json'}", *PAPER_MODE)}
+# Every Viper cell trains at a constant learning rate after warm-up, the grid's rule (module docstring): the
+# camera preset's cosine anneals over `--steps`, which viper-bench sets to 1.5x the budget's calibrated count, so
+# it would be cut off mid-anneal at a mark; the preset's own schedule is measured by benchmarks/camera_curve.py.
+CONSTANT_LR = ("--policy.scheduler=constant_with_warmup",)
+_VIPER = {"state": (f"--config_path={CONFIGS / 'viper_cpu_state.json'}", *CONSTANT_LR, *PAPER_MODE),
+          "camera": (f"--config_path={CONFIGS / 'viper_cpu_pixels.json'}", *CONSTANT_LR, *PAPER_MODE)}
 # ACT and DP at the CPU sizes of `bench.sizes` (Viper's are in its presets, checked against them).
 _ACT = ("--policy.type=act", *sizes.flags(sizes.ACT), "--policy.optimizer_lr=1e-4",
         "--policy.optimizer_lr_backbone=1e-4", "--seed=1000")

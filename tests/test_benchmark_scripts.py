@@ -6,7 +6,7 @@ import subprocess
 import sys
 
 import pytest
-from helpers import ROOT, SMALL, SUBPROCESS_ENV
+from helpers import ROOT, SMALL, SUBPROCESS_ENV, make_tiny_dataset
 
 
 def load(name):
@@ -103,6 +103,15 @@ def test_benchmark_scripts_refuse_a_folder_that_is_no_dataset(tmp_path, script, 
     proc = subprocess.run([sys.executable, ROOT / "benchmarks" / f"{script}.py", *args, "--out", str(tmp_path / "o.json")],
                           capture_output=True, text=True, env=SUBPROCESS_ENV, cwd=tmp_path, timeout=300)
     assert proc.returncode != 0 and message in proc.stderr and not (tmp_path / "o.json").exists()
+
+
+def test_bench_camera_step_refuses_a_recording_without_its_tracks_input(tmp_path):
+    """The camera track on a state-only recording: the error names the missing camera key, and no row is written."""
+    make_tiny_dataset(tmp_path / "state_only", n_episodes=1, with_images=False)
+    proc = subprocess.run([sys.executable, ROOT / "benchmarks" / "bench_camera_step.py", "--data", str(tmp_path / "state_only"),
+                           "--out", str(tmp_path / "o.jsonl")], capture_output=True, text=True, env=SUBPROCESS_ENV, timeout=300)
+    assert proc.returncode != 0 and "has no 'observation.images.top', which the camera track reads" in proc.stderr
+    assert not (tmp_path / "o.jsonl").exists()
 
 
 def test_bench_camera_step_needs_windows_after_the_first(tiny_dataset_root, tmp_path):

@@ -415,6 +415,16 @@ def test_report_shows_every_checkpoint_of_a_cell_and_its_spread(tmp_path):
     assert f"| {cell} (default) | 2.5: 0, 5.0: 10, 7.5: 30, 10.0: 44, 12.5: 20, 15.0: 36, 17.5: 8, 20.0: 2 | 2 - 44 |" in section
     assert "![checkpoints_Insertion-v0_state](checkpoints_Insertion-v0_state.png)" in section
     assert (tmp_path / "out" / "checkpoints_Insertion-v0_state.png").read_bytes()[:4] == b"\x89PNG"
+    # A longer-budget cell's checkpoints get a figure of their own, each mode a series.
+    longer = "Insertion-v0/state/act/seed0/120min"
+    with open(tmp_path / "checkpoints.jsonl", "a") as f:
+        for mode, pct in (("chunk", 40), ("ensemble", 60)):
+            f.write(json.dumps({"cell": longer, "mode": mode, "step": 1800, "train_min": 14.0, "success_pct": pct,
+                                "wilson95_pct": wilson(pct // 2, 50)}) + "\n")
+    section = write_report(results, tmp_path / "out").read_text().split("## Checkpoint to checkpoint")[1]
+    assert f"| {longer} (chunk) | 14.0: 40 | 40 - 40 |" in section and f"| {longer} (ensemble) | 14.0: 60 |" in section
+    assert "![checkpoints_Insertion-v0_state_120min](checkpoints_Insertion-v0_state_120min.png)" in section
+    assert (tmp_path / "out" / "checkpoints_Insertion-v0_state_120min.png").read_bytes()[:4] == b"\x89PNG"
     # Without the file, no section.
     (tmp_path / "checkpoints.jsonl").unlink()
     assert "## Checkpoint to checkpoint" not in write_report(results, tmp_path / "out").read_text()
@@ -428,6 +438,14 @@ def test_checkpoints_command_names_a_selection_that_matches_no_finished_cell(tmp
     assert "no finished cell of grid 'ablations' matches --only 'Insertion'" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError, match="no trained checkpoints for TransferCube-v0/state/viper-horizon1"):
         checkpoint_curve(tmp_path, Cell("TransferCube-v0", "viper-horizon1", "state"), tmp_path / "c.jsonl", "test")
+    # --steps names checkpoints the cell never saved before anything is evaluated.
+    cell = Cell("TransferCube-v0", "viper-horizon1", "state")
+    training = Training(tmp_path, cell)
+    training.dir.mkdir(parents=True)
+    training.times_file.write_text(json.dumps({"100": 60.0, "200": 120.0}))
+    with pytest.raises(ValueError, match=r"has no saved checkpoint at step\(s\) \[150\]; it saved every .* 100..200"):
+        checkpoint_curve(tmp_path, cell, tmp_path / "c.jsonl", "test", steps=[100, 150])
+    assert not (tmp_path / "c.jsonl").exists()
 
 
 def test_probe_times_a_fixed_workload_and_the_report_shows_the_days_speed(tmp_path, capsys):
@@ -557,6 +575,12 @@ def test_one_cell_end_to_end_resumes_and_is_not_run_twice(tmp_path, monkeypatch)
             assert p["eval_wall_s"] == marks[p["step"]]["eval_wall_s"] and p["success_pct"] == marks[p["step"]]["success_pct"]
     assert checkpoint_curve(tmp_path, cell, curves, "test", episodes=2, batch_size=2) == []
     assert len(curves.read_text().splitlines()) == len(lines)
+    # Chosen steps in every mode: only the evaluations not in the file yet, here the mark's other mode (from disk).
+    mark = row["evals"][0]["step"]
+    other = checkpoint_curve(tmp_path, cell, curves, "test", episodes=2, batch_size=2, steps=[mark], all_modes=True)
+    assert [(p["step"], p["mode"]) for p in other] == [(mark, "mu4")]
+    assert other[0]["success_pct"] == next(e["success_pct"] for e in row["evals"] if e["step"] == mark and e["mode"] == "mu4")
+    assert len(curves.read_text().splitlines()) == len(lines) + 1
     # ms per action of the final checkpoint, every mode, in this process, written beside the results.
     measured = json.loads(timing(tmp_path, results, "test", steps=8, track="tiny").read_text())
     assert measured["note"] == "test" and measured["steps"] == 8 and measured["cpu"] in measured["machine"]

@@ -5,6 +5,7 @@
     viper-bench timing --out outputs/bench --note "..."             # ms per action, one process
     MUJOCO_GL=egl viper-bench timing --track camera --note "..."    # the same, one track's cells (renders)
     viper-bench checkpoints --grid ablations --only Insertion       # every checkpoint of finished cells
+    viper-bench checkpoints --grid longer --only act --steps 1800 5700 --all-modes   # chosen steps, every mode
     viper-bench probe --note "..."                                  # how fast the machine is today
     viper-bench report --out outputs/bench --dest benchmarks/results/bench
 
@@ -107,6 +108,10 @@ def main(argv: list[str] | None = None) -> int:
                        "single-checkpoint figure), appended to checkpoints.jsonl beside the results")
     c.add_argument("--grid", default="state")
     c.add_argument("--only", default=None, help="only cells whose key contains this text")
+    c.add_argument("--steps", type=int, nargs="+", default=None,
+                   help="only the checkpoints at these steps (for example the steps another CPU model's cell reached "
+                        "by its marks)")
+    c.add_argument("--all-modes", action="store_true", help="every inference mode of the policy, not only its first")
     c.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     pr = sub.add_parser("probe", help="time fixed workloads (a ResNet-18 step, a Viper and an ACT camera training "
                         "step, batch 8 at 96x128): is the machine slow today, and which CPU is it? Appended to "
@@ -146,9 +151,10 @@ def main(argv: list[str] | None = None) -> int:
             if not cells:
                 raise ValueError(f"no finished cell of grid {args.grid!r} matches --only {args.only!r}")
             for cell in cells:
-                for line in checkpoint_curve(args.out, cell, results.parent / "checkpoints.jsonl", args.note):
-                    print(f"{cell.key} step {line['step']} ({line['train_min']:g} min): {line['success_pct']:.0f}%",
-                          flush=True)
+                for line in checkpoint_curve(args.out, cell, results.parent / "checkpoints.jsonl", args.note,
+                                             steps=args.steps, all_modes=args.all_modes):
+                    print(f"{cell.key} step {line['step']} ({line['train_min']:g} min, {line['mode']}): "
+                          f"{line['success_pct']:.0f}%", flush=True)
         elif args.command == "probe":
             results.parent.mkdir(parents=True, exist_ok=True)
             line = probe(results, args.note)

@@ -211,11 +211,14 @@ def checkpoint_section(points: list[dict], dest: Path) -> list[str]:
         late = [p["success_pct"] for p in pts if p["train_min"] >= pts[-1]["train_min"] / 2]
         lines.append(f"| {cell} ({mode}) | " + ", ".join(f"{p['train_min']:.1f}: {p['success_pct']:.0f}" for p in pts)
                      + f" | {min(late):.0f} - {max(late):.0f} |")
-        task, track, policy = cell.split("/")[:3]
-        figures[(task, track)].append((f"{policy} ({mode})", pts))
+        task, track, policy, *rest = cell.split("/")
+        budget = rest[1] if len(rest) > 1 else ""  # a longer-budget cell ("/120min") gets a figure of its own
+        figures[(task, track, budget)].append((f"{policy} ({mode})", pts))
     lines.append("")
-    for (task, track), series in sorted(figures.items()):
-        path = plot_success(series, f"{task}, {track} track: every checkpoint", dest / f"checkpoints_{task}_{track}.png")
+    for (task, track, budget), series in sorted(figures.items()):
+        name = "_".join(filter(None, ("checkpoints", task, track, budget)))
+        title = f"{task}, {track} track{f', {budget} run' if budget else ''}: every checkpoint evaluated"
+        path = plot_success(series, title, dest / f"{name}.png")
         lines += [f"![{path.stem}]({path.name})", ""]
     return lines
 

@@ -208,28 +208,35 @@ def evaluate_checkpoint(out: Path, cell: Cell, training: Training, step: int, mo
 
 
 def checkpoint_curve(out: Path, cell: Cell, curves: Path, note: str, episodes: int = EVAL_EPISODES,
-                     batch_size: int = 10) -> list[dict]:
-    """Every saved checkpoint of a trained cell, in the policy's first inference mode, on the same
-    held-out seeds: how far success moves between neighbouring checkpoints, i.e. the noise of a
-    figure read off one checkpoint. One line per checkpoint is appended to `curves` (JSONL) as it
-    finishes; checkpoints already there, or evaluated on disk (the marks'), are not run again."""
+                     batch_size: int = 10, steps: list[int] | None = None, all_modes: bool = False) -> list[dict]:
+    """Every saved checkpoint of a trained cell (or only `steps`), in the policy's first inference mode
+    (or every mode), on the same held-out seeds: how far success moves between neighbouring
+    checkpoints, i.e. the noise of a figure read off one checkpoint; with `steps`, the checkpoints at
+    the step counts that another cell's marks reached (a comparison across CPU models at equal steps).
+    One line per evaluation is appended to `curves` (JSONL) as it finishes; evaluations already there,
+    or on disk (the marks'), are not run again."""
     training = Training(out, cell)
     if not training.times:
         raise FileNotFoundError(f"no trained checkpoints for {cell.key} under {training.dir}")
-    mode = next(iter(cell.eval_modes))
+    saved = sorted(map(int, training.times))
+    if steps is not None and (missing := sorted(set(steps) - set(saved))):
+        raise ValueError(f"{cell.key} has no saved checkpoint at step(s) {missing}; it saved every "
+                         f"{training.save_every} steps, {saved[0]}..{saved[-1]}")
+    modes = list(cell.eval_modes) if all_modes else [next(iter(cell.eval_modes))]
     done = {(r["cell"], r["mode"], r["step"]) for r in read_jsonl(curves)}
     data = data_dir(out, cell.task, cell.track_spec)
     lines, where = [], {"eval_seed": EVAL_SEED, "note": note, "machine": machine(),
                         "cpu": cpu_key(machine_info()), "commit": commit()}
     (out / "logs").mkdir(parents=True, exist_ok=True)
     with open(out / "logs" / (cell.key.replace("/", "__") + ".log"), "ab") as log:
-        for step in sorted(map(int, training.times)):
-            if (cell.key, mode, step) in done:
-                continue
-            row = {"cell": cell.key, "mode": mode,
-                   **evaluate_checkpoint(out, cell, training, step, mode, data, log, episodes, batch_size), **where}
-            append_jsonl(curves, row)
-            lines.append(row)
+        for step in sorted(set(steps)) if steps is not None else saved:
+            for mode in modes:
+                if (cell.key, mode, step) in done:
+                    continue
+                row = {"cell": cell.key, "mode": mode,
+                       **evaluate_checkpoint(out, cell, training, step, mode, data, log, episodes, batch_size), **where}
+                append_jsonl(curves, row)
+                lines.append(row)
     return lines
 
 

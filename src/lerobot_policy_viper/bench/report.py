@@ -202,7 +202,8 @@ def checkpoint_section(points: list[dict], dest: Path) -> list[str]:
         by_cell[(p["cell"], p["mode"])].append(p)
     lines = ["## Checkpoint to checkpoint", "", "Every saved checkpoint of a cell on the same 50 seeds "
              "(`viper-bench checkpoints`): how far success moves between neighbouring checkpoints of one "
-             "training run, i.e. how much a figure read off a single checkpoint can be trusted.", "",
+             "training run, i.e. how much a figure read off a single checkpoint can be trusted; or only chosen "
+             "checkpoints (`--steps`), such as the step counts another CPU model reached by a mark.", "",
              "| cell (mode) | success at each checkpoint (minutes of training: %) | lowest - highest after the first half |",
              "|---|---|---|"]
     figures = defaultdict(list)

@@ -41,6 +41,7 @@ from lerobot_policy_viper.bench.grid import COMMON, POLICIES
 from lerobot_policy_viper.bench.machine import cpu_key, machine, machine_info
 from lerobot_policy_viper.bench.probe import step_probe
 from lerobot_policy_viper.bench.runner import append_jsonl, commit, env_vars, logged_meters
+from lerobot_policy_viper.tasks.constants import TOP_CAMERA
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -77,7 +78,7 @@ def check_dataset(data: Path, track: str) -> None:
     if not info.is_file():
         sys.exit(f"--data {data}: not a LeRobotDataset root (no meta/info.json)")
     features = json.loads(info.read_text())["features"]
-    needed = OBS_ENV_STATE if track == "state" else f"{OBS_IMAGES}.top"
+    needed = OBS_ENV_STATE if track == "state" else f"{OBS_IMAGES}.{TOP_CAMERA}"
     if needed not in features:
         sys.exit(f"--data {data}: has no {needed!r}, which the {track} track reads (features: {sorted(features)})")
 

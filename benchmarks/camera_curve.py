@@ -1,6 +1,7 @@
 """Success versus training time on camera input: Viper's CPU camera preset and LeRobot's ACT, same
-data (50 scripted Transfer Cube demos, 96x128 top camera + joints, no object poses), same budget,
-same 50 held-out evaluation seeds (100000+), real `lerobot-train` and `lerobot-eval`.
+data (50 scripted demos of one task, Transfer Cube unless `--task` says otherwise, 96x128 top camera
++ joints, no object poses), same budget, same 50 held-out evaluation seeds (100000+), real
+`lerobot-train` and `lerobot-eval`.
 
     .venv/bin/python benchmarks/camera_curve.py record  --out outputs/camera_curve
     .venv/bin/python benchmarks/camera_curve.py train   --out outputs/camera_curve --policy viper
@@ -10,6 +11,10 @@ same 50 held-out evaluation seeds (100000+), real `lerobot-train` and `lerobot-e
     .venv/bin/python benchmarks/camera_curve.py report  --out outputs/camera_curve
     .venv/bin/python benchmarks/camera_curve.py all     --out outputs/camera_curve   # the above, in order
     .venv/bin/python benchmarks/camera_curve.py train   --out outputs/camera_curve --policy viper_g4_lr3e-4 --seed 1001
+    .venv/bin/python benchmarks/camera_curve.py record  --out outputs/camera_curve_insertion --task Insertion-v0
+
+`--task` picks the task (every stage of one `--out` folder must name the same one: `record` writes it
+beside the data and the other stages refuse a different one).
 
 `--seed` trains another seed of a policy (run folder `train/<policy>_seed<S>`; 1000, the presets'
 seed, keeps `train/<policy>`). Every run records the machine (CPU model) and the speed probe at its
@@ -42,10 +47,11 @@ from lerobot_policy_viper.bench import sizes
 from lerobot_policy_viper.bench.machine import cpu_key, machine, machine_info
 from lerobot_policy_viper.bench.probe import step_probe
 from lerobot_policy_viper.bench.stats import wilson
+from lerobot_policy_viper.tasks import TASKS
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
-TASK = "TransferCube-v0"
+DEFAULT_TASK = "TransferCube-v0"
 EVAL_SEED = 100_000
 MARKS_MIN = (10, 20, 30, 45, 60)
 
@@ -142,16 +148,30 @@ def env_vars() -> dict:
     return {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl", "TOKENIZERS_PARALLELISM": "false"}
 
 
-def data_dir(out: Path) -> Path:
-    return out / "data" / "tc_cam96"
+def data_dir(out: Path, task: str = DEFAULT_TASK) -> Path:
+    """The recorded dataset (`tc_cam96`: the Transfer Cube campaign's folder name, kept)."""
+    return out / "data" / ("tc_cam96" if task == DEFAULT_TASK else f"{task}_cam96")
+
+
+def task_file(out: Path) -> Path:
+    return out / "data" / "task.txt"
+
+
+def check_task(args) -> None:
+    """An `--out` folder holds one task's data, runs and rows: refuse a stage that names another."""
+    recorded = task_file(args.out).read_text().strip() if task_file(args.out).is_file() else DEFAULT_TASK
+    if (data_dir(args.out, recorded) / "meta" / "info.json").is_file() and recorded != args.task:
+        raise SystemExit(f"{args.out} holds {recorded!r} data, not --task {args.task!r}: use another --out")
 
 
 def record(args) -> None:
-    if (data_dir(args.out) / "meta" / "info.json").is_file():
-        print(f"reusing {data_dir(args.out)}")
-        return
-    subprocess.run([str(BIN / "viper-record"), "--task", TASK, "--episodes", "50", "--root", str(data_dir(args.out)),
-                    "--image-size", "96x128", "--seed", "0"], check=True, env=env_vars())
+    if (data_dir(args.out, args.task) / "meta" / "info.json").is_file():
+        print(f"reusing {data_dir(args.out, args.task)}")
+    else:
+        subprocess.run([str(BIN / "viper-record"), "--task", args.task, "--episodes", "50",
+                        "--root", str(data_dir(args.out, args.task)), "--image-size", "96x128", "--seed", "0"],
+                       check=True, env=env_vars())
+    task_file(args.out).write_text(args.task + "\n")
 
 
 SEED = 1000  # the presets' training seed
@@ -173,7 +193,7 @@ def total_steps(args, policy: str) -> int:
 def train_command(args, policy: str) -> list[str]:
     """The fresh (not resumed) `lerobot-train` command line of `policy`'s run."""
     every, total = save_every(args, policy), total_steps(args, policy)
-    return [str(BIN / "lerobot-train"), *POLICIES[policy]["flags"], f"--dataset.root={data_dir(args.out)}",
+    return [str(BIN / "lerobot-train"), *POLICIES[policy]["flags"], f"--dataset.root={data_dir(args.out, args.task)}",
             "--dataset.repo_id=local/viper_aloha", f"--output_dir={args.out / 'train' / run_name(args, policy)}",
             f"--steps={total}", f"--save_freq={every}", "--policy.device=cpu", f"--seed={args.seed}"]
 
@@ -261,7 +281,7 @@ def evaluate(args) -> None:
         out = args.out / "eval" / f"{name}_{step:06d}"
         shutil.rmtree(out, ignore_errors=True)
         cmd = [str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=viper_aloha",
-               f"--env.task={TASK}", "--env.obs_type=pixels_agent_pos", f"--env.recording={data_dir(args.out)}",
+               f"--env.task={args.task}", "--env.obs_type=pixels_agent_pos", f"--env.recording={data_dir(args.out, args.task)}",
                f"--eval.n_episodes={args.episodes}", f"--eval.batch_size={args.eval_batch}",
                "--eval.use_async_envs=false", "--policy.use_amp=false",  # fp32 inference for every run
                f"--seed={EVAL_SEED}", f"--output_dir={out}"]
@@ -273,7 +293,7 @@ def evaluate(args) -> None:
         agg = info["overall"]
         n = agg["n_episodes"]
         k = round(agg["pc_success"] * n / 100)
-        row = {"policy": args.policy, "seed": args.seed, "run": args.run, "step": step, "mark_min": mark, "train_min": round(times[str(step)] / 60, 2),
+        row = {"task": args.task, "policy": args.policy, "seed": args.seed, "run": args.run, "step": step, "mark_min": mark, "train_min": round(times[str(step)] / 60, 2),
                "success_pct": round(100 * k / n, 1), "successes": k, "episodes": n, "wilson95_pct": wilson(k, n),
                "avg_max_reward": agg.get("avg_max_reward"), "eval_seed": EVAL_SEED,
                "eval_wall_s": round(time.perf_counter() - start), "note": args.note,
@@ -299,7 +319,7 @@ def report(args) -> None:
     import matplotlib.pyplot as plt
 
     rows = [json.loads(line) for line in (args.out / "results.jsonl").read_text().splitlines()]
-    summary = {"task": TASK, "data": "50 scripted demos, 96x128 top camera + joints, no environment state",
+    summary = {"task": args.task, "data": "50 scripted demos, 96x128 top camera + joints, no environment state",
                "eval": f"{args.episodes} episodes, seeds {EVAL_SEED}+, lerobot-eval, env viper_aloha pixels_agent_pos",
                "machine": machine(), "policies": {}}
     fig, ax = plt.subplots(figsize=(6.5, 5.2))
@@ -324,7 +344,7 @@ def report(args) -> None:
     ax.set_xlabel("training wall-clock (min, 2-core CPU)")
     ax.set_ylabel(f"success % ({args.episodes} held-out seeds, Wilson 95%)")
     ax.set_ylim(-2, 102)
-    ax.set_title(f"{TASK}, camera 96x128 + joints" + (f"\ntrained on {cpus.pop()}" if len(cpus) == 1 else ""),
+    ax.set_title(f"{args.task}, camera 96x128 + joints" + (f"\ntrained on {cpus.pop()}" if len(cpus) == 1 else ""),
                  fontsize="small")
     ax.grid(alpha=0.3)
     ax.legend(fontsize="x-small", loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)  # below the axes
@@ -345,6 +365,7 @@ def main() -> None:
     ap.add_argument("stage", choices=("record", "train", "eval", "report", "all"))
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "camera_curve")
     ap.add_argument("--policy", choices=tuple(POLICIES), default="viper")
+    ap.add_argument("--task", default=DEFAULT_TASK, choices=tuple(TASKS), help="the task of this --out folder")
     ap.add_argument("--budget-minutes", type=float, default=60)
     ap.add_argument("--save-minutes", type=float, default=5)
     ap.add_argument("--s-per-step", type=float, default=None, help="measured s per step (default: per policy)")
@@ -358,6 +379,7 @@ def main() -> None:
     ap.add_argument("--dest", type=Path, default=ROOT / "benchmarks" / "results" / "camera_curve",
                     help="where `report` writes the summary, the plot and the runs' records")
     args = ap.parse_args()
+    check_task(args)
     if args.stage in ("record", "all"):
         record(args)
     for policy in (POLICIES if args.stage == "all" else [args.policy]):

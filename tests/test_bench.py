@@ -340,6 +340,12 @@ def test_report_shows_the_camera_curves_with_each_runs_cpu_and_probe(tmp_path):
             "92% [81, 97] (20.9) |") in section
     assert "| act | - | 1 | not recorded | - | - | 66% [52, 78] (19.1) |" in section
     assert "## Camera curves" not in write_report(results, tmp_path / "out").read_text()  # only when given
+    (curves / "insertion_cpu_b").mkdir()
+    (curves / "insertion_cpu_b" / "results.jsonl").write_text(json.dumps({**points[0], "task": "Insertion-v0"}) + "\n")
+    report = write_report(results, tmp_path / "out", curves).read_text()
+    transfer = report.split("## Camera curves, Transfer Cube")[1].split("\n## ")[0]
+    insertion = report.split("## Camera curves, Insertion")[1].split("\n## ")[0]
+    assert "### insertion_cpu_b" in insertion and "insertion_cpu_b" not in transfer and "### [cpu_b]" in transfer
 
 
 def test_a_comparison_says_when_its_cells_trained_on_different_cpus(tmp_path):

@@ -86,7 +86,7 @@ def test_camera_curve_names_a_run_folder_per_seed(tmp_path):
     cc = load("camera_curve")
 
     class Args:
-        out, save_minutes, budget_minutes, s_per_step, seed = tmp_path, 5, 60, 2.0, cc.SEED
+        out, save_minutes, budget_minutes, s_per_step, seed, task = tmp_path, 5, 60, 2.0, cc.SEED, cc.DEFAULT_TASK
 
     assert cc.run_name(Args, "act") == "act"
     cmd = cc.train_command(Args, "viper_g4_lr3e-4")
@@ -100,7 +100,7 @@ def test_camera_curve_reports_the_command_a_run_ran_and_searches_acts_rate_whole
     cc = load("camera_curve")
 
     class Args:
-        out, save_minutes, budget_minutes, s_per_step, seed = tmp_path, 5, 30, 1.0, cc.SEED
+        out, save_minutes, budget_minutes, s_per_step, seed, task = tmp_path, 5, 30, 1.0, cc.SEED, cc.DEFAULT_TASK
 
     (tmp_path / "train").mkdir()
     (tmp_path / "train" / "act_command.txt").write_text(f"{cc.ROOT}/.venv/bin/lerobot-train --steps=1234\n")
@@ -109,6 +109,24 @@ def test_camera_curve_reports_the_command_a_run_ran_and_searches_acts_rate_whole
     flags = cc.POLICIES["act_lr3e-4_cos_bf16"]["flags"]
     assert {"--policy.optimizer_lr_backbone=3e-4", "--optimizer.lr=3e-4", "--policy.use_amp=true"} <= set(flags)
     assert not any(f.endswith("=1e-4") and "lr" in f for f in flags)
+
+
+def test_camera_curve_keeps_one_task_per_output_folder(tmp_path):
+    """`--task` trains and evaluates that task's data; a folder that holds another task's data is refused."""
+    cc = load("camera_curve")
+
+    class Args:
+        out, save_minutes, budget_minutes, s_per_step, seed, task = tmp_path, 5, 30, 1.0, cc.SEED, "Insertion-v0"
+
+    cmd = cc.train_command(Args, "act_cos")
+    assert f"--dataset.root={tmp_path / 'data' / 'Insertion-v0_cam96'}" in cmd
+    cc.check_task(Args)  # nothing recorded yet: any task
+    (tmp_path / "data" / "tc_cam96" / "meta").mkdir(parents=True)
+    (tmp_path / "data" / "tc_cam96" / "meta" / "info.json").write_text("{}")
+    with pytest.raises(SystemExit, match="holds 'TransferCube-v0' data, not --task 'Insertion-v0'"):
+        cc.check_task(Args)  # a folder from before `--task` holds Transfer Cube
+    Args.task = cc.DEFAULT_TASK
+    cc.check_task(Args)
 
 
 def test_camera_curve_stops_after_the_last_checkpoint_its_budget_mark_can_use():

@@ -9,6 +9,7 @@ reached each reward stage) and a success-versus-training-time PNG.
 
 import json
 import os
+import re
 from collections import defaultdict
 from pathlib import Path
 
@@ -395,36 +396,45 @@ def _probe_text(probe) -> str:
 
 
 def camera_curve_section(root: Path, dest: Path) -> list[str]:
-    """The camera curves (`benchmarks/camera_curve.py`, Transfer Cube): per run folder under `root`
-    (one CPU model each), every policy and training seed's success at each mark, with the CPU it
-    trained on and the speed probe at its start."""
+    """The camera curves (`benchmarks/camera_curve.py`): per task, per run folder under `root` (one
+    task and one CPU model each), every policy and training seed's success at each mark, with the
+    CPU it trained on and the speed probe at its start. Rows without a task are Transfer Cube's
+    (the curves before `--task`)."""
     folders = sorted(p.parent for p in root.rglob("results.jsonl"))
-    if not folders:
-        return []
-    lines = ["## Camera curves, Transfer Cube", "",
-             "From `benchmarks/camera_curve.py`: Viper and ACT on one camera dataset (50 scripted demos, 96x128 top "
-             "camera + joints), checkpoints evaluated on the 50 held-out seeds; success at each mark, minutes of "
-             "training in brackets. Each folder's README says how its runs ran, their schedules and what else shared "
-             "the machine; compare rows within a folder. Probe: a ResNet-18 step / one Viper / one ACT camera "
-             "training step, seconds, as the run started.", ""]
+    by_task = defaultdict(list)
     for folder in folders:
         points = read_jsonl(folder / "results.jsonl")
-        marks = sorted({p["mark_min"] for p in points})
-        runs = defaultdict(dict)
-        for p in points:
-            runs[(p["policy"], p.get("seed"), p.get("run") or 1)][p["mark_min"]] = p
-        readme = folder / "README.md"
-        name = folder.name if folder != root else f"{root.name} (first runs)"
-        link = f"[{name}]({os.path.relpath(readme, dest)})" if readme.is_file() else name
-        lines += [f"### {link}", "", "| policy | seed | run | CPU | probe s | " + " | ".join(f"{m:g} min" for m in marks) + " |",
-                  "|---|---|---|---|---|" + "---|" * len(marks)]
-        for (policy, seed, run), by_mark in sorted(runs.items(), key=lambda kv: (kv[0][0], kv[0][1] or 0, kv[0][2])):
-            first = next(iter(by_mark.values()))
-            cells = [f"{_cell_text(by_mark[m])} ({by_mark[m]['train_min']:g})" if m in by_mark else "-" for m in marks]
-            lines.append(f"| {policy} | {'-' if seed is None else seed} | {run} | {first.get('train_cpu') or 'not recorded'} | "
-                         f"{_probe_text(first.get('train_probe_s'))} | " + " | ".join(cells) + " |")
-        lines.append("")
+        by_task[points[0].get("task", "TransferCube-v0") if points else "TransferCube-v0"].append((folder, points))
+    lines = []
+    for task in sorted(by_task, key=lambda t: list(TASKS).index(t) if t in TASKS else len(TASKS)):
+        title = re.sub(r"(?<=[a-z])(?=[A-Z])", " ", task.removesuffix("-v0"))  # TransferCube-v0 -> Transfer Cube
+        lines += [f"## Camera curves, {title}", "",
+                  "From `benchmarks/camera_curve.py`: Viper and ACT on one camera dataset (50 scripted demos, 96x128 "
+                  "top camera + joints), checkpoints evaluated on the 50 held-out seeds; success at each mark, minutes "
+                  "of training in brackets. Each folder's README says how its runs ran, their schedules and what else "
+                  "shared the machine; compare rows within a folder. Probe: a ResNet-18 step / one Viper / one ACT "
+                  "camera training step, seconds, as the run started.", ""]
+        for folder, points in by_task[task]:
+            lines += _camera_curve_folder(root, folder, points, dest)
     return lines
+
+
+def _camera_curve_folder(root: Path, folder: Path, points: list[dict], dest: Path) -> list[str]:
+    marks = sorted({p["mark_min"] for p in points})
+    runs = defaultdict(dict)
+    for p in points:
+        runs[(p["policy"], p.get("seed"), p.get("run") or 1)][p["mark_min"]] = p
+    readme = folder / "README.md"
+    name = folder.name if folder != root else f"{root.name} (first runs)"
+    link = f"[{name}]({os.path.relpath(readme, dest)})" if readme.is_file() else name
+    lines = [f"### {link}", "", "| policy | seed | run | CPU | probe s | " + " | ".join(f"{m:g} min" for m in marks) + " |",
+             "|---|---|---|---|---|" + "---|" * len(marks)]
+    for (policy, seed, run), by_mark in sorted(runs.items(), key=lambda kv: (kv[0][0], kv[0][1] or 0, kv[0][2])):
+        first = next(iter(by_mark.values()))
+        cells = [f"{_cell_text(by_mark[m])} ({by_mark[m]['train_min']:g})" if m in by_mark else "-" for m in marks]
+        lines.append(f"| {policy} | {'-' if seed is None else seed} | {run} | {first.get('train_cpu') or 'not recorded'} | "
+                     f"{_probe_text(first.get('train_probe_s'))} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 GOAL_PCT = 90  # issue 33's goal: Viper at the state preset's default mode >= 90% within GOAL_BUDGET_MIN

@@ -379,6 +379,20 @@ def test_a_longer_budget_verdict_names_a_days_speed_on_the_same_cpu_model(tmp_pa
             "Viper better.") in longer
 
 
+def test_a_days_speed_reads_every_probe_workload_both_rows_recorded():
+    """One workload caught at a slow instant (the ResNet-18 step here) does not make a day: where both rows
+    recorded several, their geometric mean compares the days."""
+    viper, dp = _row("CubeStorage-v0", "viper", 0), _row("CubeStorage-v0", "dp", 2)
+    viper["probe_s"], dp["probe_s"] = 0.268, 0.677
+    assert "viper's day 2.53x faster" in report_mod.same_cpu_note(viper, dp)  # ResNet-18 alone
+    viper["probe_steps"] = {"resnet18_s": 0.268, "viper_camera_step_s": 1.40, "act_camera_step_s": 0.42}
+    dp["probe_steps"] = {"resnet18_s": 0.677, "viper_camera_step_s": 1.00, "act_camera_step_s": 0.30}
+    assert report_mod.same_cpu_note(viper, dp) == ""  # 1.09x apart: within PROBE_SPREAD
+    dp["probe_steps"]["act_camera_step_s"] = 0.60
+    assert report_mod.same_cpu_note(viper, dp) == (" (same CPU model, probes 0.540 / 0.741 s, geometric mean of 3 "
+                                                   "workloads: viper's day 1.37x faster)")
+
+
 def test_a_probe_marked_contended_names_no_days_speed(tmp_path):
     """A probe timed beside other work reads the load: the verdicts ignore it and the speed table says why."""
     viper, pooled = _row("Insertion-v0", "viper", 4, track="camera"), _row("Insertion-v0", "viper-pool2", 10, track="camera")

@@ -8,6 +8,7 @@ reached each reward stage) and a success-versus-training-time PNG.
 """
 
 import json
+import math
 import os
 import re
 from collections import defaultdict
@@ -106,10 +107,28 @@ def cpu_of(row: dict) -> tuple[str | None, bool]:
 PROBE_SPREAD = 1.15  # probes this far apart or more (ratio) are a different day's speed, worth saying
 
 
+PROBE_WORKLOADS = ("resnet18_s", "viper_camera_step_s", "act_camera_step_s")  # `probe_steps` keys
+
+
 def day_probe(row: dict) -> float | None:
     """The row's speed probe, None where the row marks it as timed beside other work (`probe_contended`:
     why), since a contended probe reads the load, not the day's speed."""
     return None if row.get("probe_contended") else row.get("probe_s")
+
+
+def day_probes(a: dict, b: dict) -> tuple[float, float, str] | None:
+    """The two rows' day speeds, comparable: the geometric mean of the probe workloads both recorded
+    (`probe_steps`; one workload caught at a slow instant then moves the figure less), else their
+    ResNet-18 probes; with a label for the first. None where either is missing or contended."""
+    pa, pb = day_probe(a), day_probe(b)
+    if pa is None or pb is None:
+        return None
+    sa, sb = a.get("probe_steps") or {}, b.get("probe_steps") or {}
+    common = [k for k in PROBE_WORKLOADS if sa.get(k) and sb.get(k)]
+    if len(common) < 2:
+        return pa, pb, ""
+    gmean = lambda steps: math.prod(steps[k] for k in common) ** (1 / len(common))  # noqa: E731
+    return gmean(sa), gmean(sb), f", geometric mean of {len(common)} workloads"
 
 
 def same_cpu_note(a: dict, b: dict) -> str:
@@ -122,10 +141,11 @@ def same_cpu_note(a: dict, b: dict) -> str:
     if ca != cb:
         return f" (different CPUs: {ca} / {cb}{', inferred' if ia or ib else ''})"
     same = "same CPU, inferred" if ia or ib else "same CPU model"
-    pa, pb = day_probe(a), day_probe(b)
-    if pa and pb and max(pa, pb) / min(pa, pb) >= PROBE_SPREAD:
+    probes = day_probes(a, b)
+    if probes and max(probes[:2]) / min(probes[:2]) >= PROBE_SPREAD:
+        pa, pb, how = probes
         faster = a["policy"] if pa < pb else b["policy"]
-        return f" ({same}, probes {pa:.3f} / {pb:.3f} s: {faster}'s day {max(pa, pb) / min(pa, pb):.2f}x faster)"
+        return f" ({same}, probes {pa:.3f} / {pb:.3f} s{how}: {faster}'s day {max(pa, pb) / min(pa, pb):.2f}x faster)"
     return f" ({same})" if ia or ib else ""
 
 

@@ -411,7 +411,7 @@ def longer_section(rows: list[dict], dest: Path) -> list[str]:
 
 def _probe_text(probe) -> str:
     if isinstance(probe, dict):
-        return " / ".join(f"{probe[k]:.3f}" for k in ("resnet18_s", "viper_camera_step_s", "act_camera_step_s") if k in probe)
+        return " / ".join(f"{probe[k]:.3f}" for k in PROBE_WORKLOADS if k in probe)
     return "-" if probe is None else f"{probe:.3f}"
 
 
@@ -424,7 +424,8 @@ def camera_curve_section(root: Path, dest: Path) -> list[str]:
     by_task = defaultdict(list)
     for folder in folders:
         points = read_jsonl(folder / "results.jsonl")
-        by_task[points[0].get("task", "TransferCube-v0") if points else "TransferCube-v0"].append((folder, points))
+        first_task = "TransferCube-v0"  # the curves from before `camera_curve.py --task` recorded no task
+        by_task[points[0].get("task", first_task) if points else first_task].append((folder, points))
     lines = []
     for task in sorted(by_task, key=lambda t: list(TASKS).index(t) if t in TASKS else len(TASKS)):
         title = re.sub(r"(?<=[a-z])(?=[A-Z])", " ", task.removesuffix("-v0"))  # TransferCube-v0 -> Transfer Cube

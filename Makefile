@@ -21,8 +21,12 @@ setup: $(VENV)/.installed
 demo: setup
 	$(PY) scripts/demo.py
 
+# The suite runs in TEST_WORKERS pytest-xdist processes, a test file each at a time (module fixtures are
+# built once); most of a test's time is single-threaded (imports, command lines starting, MuJoCo), so
+# one process per core keeps both busy. `make test TEST_WORKERS=0` runs it in one process.
+TEST_WORKERS ?= $(shell nproc 2>/dev/null || echo 2)
 test: setup
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile
 
 # The benchmarks docs/performance.md lists, on two small recorded datasets (10 Transfer Cube demos each:
 # state-only, and 96x128 camera + joints). Run it with nothing else on the machine; each script

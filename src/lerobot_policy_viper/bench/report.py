@@ -422,9 +422,9 @@ def camera_curve_section(root: Path, dest: Path) -> list[str]:
     (the curves before `--task`)."""
     folders = sorted(p.parent for p in root.rglob("results.jsonl"))
     by_task = defaultdict(list)
+    first_task = "TransferCube-v0"  # the curves from before `camera_curve.py --task` recorded no task
     for folder in folders:
         points = read_jsonl(folder / "results.jsonl")
-        first_task = "TransferCube-v0"  # the curves from before `camera_curve.py --task` recorded no task
         by_task[points[0].get("task", first_task) if points else first_task].append((folder, points))
     lines = []
     for task in sorted(by_task, key=lambda t: list(TASKS).index(t) if t in TASKS else len(TASKS)):

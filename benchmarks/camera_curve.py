@@ -112,6 +112,20 @@ POLICIES = {
         "flags": [PIXELS_PRESET, *LR_3E4, *VIPER_COSINE, BF16],
         "s_per_step": 1.6,
     },
+    # Fewer camera frames per window (issue 32's per-sample cost), `viper_lr3e-4_cos` otherwise: a
+    # window encodes 10 frames at the preset (history t-40..t, targets t+10..t+50), 4 with two history
+    # frames (t-40, t) and targets t+25, t+50, 2 with the current frame and one target at t+50 (ACT
+    # encodes 1). Image tokens shrink with them (60 -> 24 -> 12): what is learnt changes.
+    "viper_h2_lr3e-4_cos": {
+        "flags": [PIXELS_PRESET, *LR_3E4, *VIPER_COSINE, "--policy.image_history_frames=2",
+                  "--policy.image_history_stride=40", "--policy.image_target_steps=[25,50]"],
+        "s_per_step": 2.0,
+    },
+    "viper_h1_lr3e-4_cos": {
+        "flags": [PIXELS_PRESET, *LR_3E4, *VIPER_COSINE, "--policy.image_history_frames=1",
+                  "--policy.image_target_steps=[50]"],
+        "s_per_step": 1.5,
+    },
     # `windows_per_sample=4` at 4 samples per batch: the preset's 16 training windows per step from
     # 4 anchors, each distinct frame encoded once; lr 3e-4 (backbone too).
     "viper_g4_lr3e-4": {

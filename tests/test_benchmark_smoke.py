@@ -143,3 +143,17 @@ def test_camera_curve_stops_after_the_last_checkpoint_its_budget_mark_can_use():
     assert not cc._budget_spent(Args, {"337": 320.0, "674": 615.0, "1011": 905.0, "1348": 1220.0, "1685": 1505.0}, 2022)
     Args.budget_minutes = 45  # a longer budget resumes the same run
     assert not cc._budget_spent(Args, {"337": 360.0, "674": 700.0, "1011": 1010.0, "1348": 1315.0, "1685": 1640.0}, 3033)
+
+
+@pytest.mark.parametrize("policy, frames", [("viper_lr3e-4_cos", 10), ("viper_h2_lr3e-4_cos", 4), ("viper_h1_lr3e-4_cos", 2)])
+def test_camera_curve_recipes_with_fewer_history_frames_read_fewer_camera_frames(policy, frames):
+    """The recipes' `--policy.*` flags parse into a config whose windows read that many camera frames."""
+    import draccus
+
+    from lerobot_policy_viper.configuration_viper import ViperConfig
+
+    cc = load("camera_curve")
+    flags = [f.replace("--policy.", "--", 1) for f in cc.POLICIES[policy]["flags"] if f.startswith("--policy.")]
+    config = draccus.parse(ViperConfig, args=flags)
+    assert len(config.image_observation_delta_indices) == frames
+    assert len(config.image_target_steps) <= config.image_history_frames

@@ -183,6 +183,29 @@ def test_cached_features_equal_recomputation_from_scratch():
     torch.testing.assert_close(cached, scratch)
 
 
+@pytest.mark.parametrize("frames, stride, targets", [(1, 3, (8,)), (2, 9, (4, 8))])
+def test_fewer_history_frames_train_and_act_from_the_cache(frames, stride, targets):
+    """The camera curve's lean recipes (one or two history frames): a finite loss, an image term,
+    and the cached inference path equal to the model on the same frames from scratch."""
+    policy = make_policy(image_history_frames=frames, image_history_stride=stride, image_target_steps=targets)
+    cfg = policy.config
+    loss, info = policy.forward(random_training_batch(cfg))
+    assert torch.isfinite(loss) and info["extero_mse"] > 0
+    assert len(cfg.image_observation_delta_indices) == frames + len(targets)
+    policy.eval()
+    g = torch.Generator().manual_seed(5)
+    observations = [observation(cfg, g) for _ in range(cfg.image_history_stride + 2)]
+    for obs in observations[:-1]:
+        policy.select_action(obs)
+    cached = policy.predict_action_chunk(observations[-1])
+    t = len(observations) - 1
+    states = torch.stack([observations[max(0, t - j)][OBS_STATE] for j in reversed(range(cfg.proprio_history))], 1)
+    frames_ = torch.stack([observations[max(0, t + o)][IMG] for o in cfg.image_history_offsets], 1)
+    with torch.no_grad():
+        scratch = policy.model(states, policy.model.camera_features([frames_]))["action"]
+    torch.testing.assert_close(cached, scratch)
+
+
 def test_reset_clears_history():
     policy = make_policy().eval()
     g = torch.Generator().manual_seed(4)

@@ -174,13 +174,17 @@ def test_cached_features_equal_recomputation_from_scratch():
         policy.select_action(obs)
     cached = policy.predict_action_chunk(observations[-1])
 
-    t = len(observations) - 1
+    torch.testing.assert_close(cached, actions_from_scratch(policy, observations))
+
+
+def actions_from_scratch(policy, observations):
+    """The model's action chunk at the last observation, from the raw histories (no cache)."""
+    cfg, t = policy.config, len(observations) - 1
     clamp = lambda i: observations[max(0, i)]  # noqa: E731  (episode-start padding)
     states = torch.stack([clamp(t - j)[OBS_STATE] for j in reversed(range(cfg.proprio_history))], 1)
     frames = torch.stack([clamp(t + o)[IMG] for o in cfg.image_history_offsets], 1)  # (B, F, 3, h, w)
     with torch.no_grad():
-        scratch = policy.model(states, policy.model.camera_features([frames]))["action"]
-    torch.testing.assert_close(cached, scratch)
+        return policy.model(states, policy.model.camera_features([frames]))["action"]
 
 
 @pytest.mark.parametrize("frames, stride, targets", [(1, 3, (8,)), (2, 9, (4, 8))])
@@ -198,12 +202,7 @@ def test_fewer_history_frames_train_and_act_from_the_cache(frames, stride, targe
     for obs in observations[:-1]:
         policy.select_action(obs)
     cached = policy.predict_action_chunk(observations[-1])
-    t = len(observations) - 1
-    states = torch.stack([observations[max(0, t - j)][OBS_STATE] for j in reversed(range(cfg.proprio_history))], 1)
-    frames_ = torch.stack([observations[max(0, t + o)][IMG] for o in cfg.image_history_offsets], 1)
-    with torch.no_grad():
-        scratch = policy.model(states, policy.model.camera_features([frames_]))["action"]
-    torch.testing.assert_close(cached, scratch)
+    torch.testing.assert_close(cached, actions_from_scratch(policy, observations))
 
 
 def test_reset_clears_history():

@@ -111,6 +111,26 @@ def test_camera_curve_reports_the_command_a_run_ran_and_searches_acts_rate_whole
     assert not any(f.endswith("=1e-4") and "lr" in f for f in flags)
 
 
+def test_the_2frame_camera_preset_is_the_camera_curves_2frame_recipe():
+    """`configs/viper_cpu_pixels_2frames.json` holds what `camera_curve.py` trained as
+    `viper_h1_lr3e-4_cos` (the camera preset and that recipe's flags), and the steps of its 60-minute run."""
+    cc = load("camera_curve")
+    preset = json.loads((ROOT / "configs" / "viper_cpu_pixels.json").read_text())
+    config_path, *flags = cc.POLICIES["viper_h1_lr3e-4_cos"]["flags"]
+    assert config_path == cc.PIXELS_PRESET
+    for flag in flags:
+        key, value = flag.removeprefix("--policy.").split("=", 1)
+        try:
+            preset["policy"][key] = json.loads(value)
+        except json.JSONDecodeError:
+            preset["policy"][key] = value
+    two_frames = json.loads((ROOT / "configs" / "viper_cpu_pixels_2frames.json").read_text())
+    assert two_frames["policy"] == preset["policy"]
+    assert {k: v for k, v in two_frames.items() if k not in ("policy", "steps", "save_freq")} == {
+        k: v for k, v in preset.items() if k not in ("policy", "steps", "save_freq")}
+    assert (two_frames["steps"], two_frames["save_freq"]) == (3276, 273)
+
+
 def test_camera_curve_keeps_one_task_per_output_folder(tmp_path):
     """`--task` trains and evaluates that task's data; a folder that holds another task's data is refused."""
     cc = load("camera_curve")

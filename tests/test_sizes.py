@@ -10,7 +10,8 @@ from helpers import ROOT, features
 from lerobot_policy_viper.bench import grid, probe, sizes
 
 
-@pytest.mark.parametrize("preset", ["viper_cpu_state.json", "viper_cpu_pixels.json"])
+@pytest.mark.parametrize("preset", ["viper_cpu_state.json", "viper_cpu_pixels.json",
+                                    "viper_cpu_pixels_2frames.json"])
 def test_the_cpu_presets_hold_the_viper_cpu_sizes(preset):
     policy = json.loads((ROOT / "configs" / preset).read_text())["policy"]
     assert {k: policy.get(k) for k in sizes.VIPER} == sizes.VIPER

@@ -126,8 +126,10 @@ def test_the_2frame_camera_preset_is_the_camera_curves_2frame_recipe():
             preset["policy"][key] = value
     two_frames = json.loads((ROOT / "configs" / "viper_cpu_pixels_2frames.json").read_text())
     assert two_frames["policy"] == preset["policy"]
-    assert {k: v for k, v in two_frames.items() if k not in ("policy", "steps", "save_freq")} == {
-        k: v for k, v in preset.items() if k not in ("policy", "steps", "save_freq")}
+    def run_fields(config: dict) -> dict:  # all but the policy and the run's length
+        return {k: v for k, v in config.items() if k not in ("policy", "steps", "save_freq")}
+
+    assert run_fields(two_frames) == run_fields(preset)
     assert (two_frames["steps"], two_frames["save_freq"]) == (3276, 273)
 
 

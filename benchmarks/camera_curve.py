@@ -126,6 +126,13 @@ POLICIES = {
                   "--policy.image_target_steps=[50]"],
         "s_per_step": 1.5,
     },
+    # `viper_h1_lr3e-4_cos` under bf16 autocast: the 2-frame recipe where bf16 is in hardware, to
+    # decide whether it replaces the 10-frame `viper_lr3e-4_cos_bf16` (today's preset) there.
+    "viper_h1_lr3e-4_cos_bf16": {
+        "flags": [PIXELS_PRESET, *LR_3E4, *VIPER_COSINE, "--policy.image_history_frames=1",
+                  "--policy.image_target_steps=[50]", BF16],
+        "s_per_step": 0.9,
+    },
     # `windows_per_sample=4` at 4 samples per batch: the preset's 16 training windows per step from
     # 4 anchors, each distinct frame encoded once; lr 3e-4 (backbone too).
     "viper_g4_lr3e-4": {

@@ -133,6 +133,14 @@ def test_the_2frame_camera_preset_is_the_camera_curves_2frame_recipe():
     assert (two_frames["steps"], two_frames["save_freq"]) == (3276, 273)
 
 
+def test_the_camera_curves_bf16_recipes_are_their_fp32_recipes_under_autocast():
+    """Each `*_bf16` recipe is its fp32 recipe with bf16 autocast appended, nothing else, so that a
+    bf16 run against an fp32 one (or against another bf16 recipe) changes one factor."""
+    cc = load("camera_curve")
+    for name in ("viper_lr3e-4_cos", "viper_h1_lr3e-4_cos", "act_cos"):
+        assert cc.POLICIES[f"{name}_bf16"]["flags"] == [*cc.POLICIES[name]["flags"], cc.BF16], name
+
+
 def test_camera_curve_keeps_one_task_per_output_folder(tmp_path):
     """`--task` trains and evaluates that task's data; a folder that holds another task's data is refused."""
     cc = load("camera_curve")

@@ -264,12 +264,13 @@ MARK_TOLERANCE_S = 60  # `eval` takes a mark's checkpoint up to a minute past it
 def _budget_spent(args, times: dict, total: int) -> bool:
     """The run's last checkpoint that the budget's mark can use is written: the step count is
     reached, or the next checkpoint (at the mean pace so far) would land more than
-    `MARK_TOLERANCE_S` past the budget."""
+    `MARK_TOLERANCE_S` past the budget (or past `--stop-minutes`, where given)."""
     if not times:
         return False
     last = max(times.values())
     pace = last / len(times)  # seconds per checkpoint interval so far
-    return max(map(int, times)) >= total or last + pace > args.budget_minutes * 60 + MARK_TOLERANCE_S
+    until = min(args.budget_minutes, args.stop_minutes or math.inf)
+    return max(map(int, times)) >= total or last + pace > until * 60 + MARK_TOLERANCE_S
 
 
 def _note_checkpoints(run: Path, times: dict, offset: float, start: float, times_file: Path) -> None:
@@ -389,6 +390,9 @@ def main() -> None:
     ap.add_argument("--task", default=DEFAULT_TASK, choices=tuple(TASKS), help="the task of this --out folder")
     ap.add_argument("--budget-minutes", type=float, default=60)
     ap.add_argument("--save-minutes", type=float, default=5)
+    ap.add_argument("--stop-minutes", type=float, default=None,
+                    help="train: stop early, after the checkpoint this mark can use, keeping the schedule of "
+                         "--budget-minutes (the first part of a longer cosine; resume later for the rest)")
     ap.add_argument("--s-per-step", type=float, default=None, help="measured s per step (default: per policy)")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--eval-batch", type=int, default=10)

@@ -163,7 +163,7 @@ def test_camera_curve_stops_after_the_last_checkpoint_its_budget_mark_can_use():
     cc = load("camera_curve")
 
     class Args:
-        budget_minutes = 30
+        budget_minutes, stop_minutes = 30, None
 
     assert not cc._budget_spent(Args, {}, 2022)
     assert not cc._budget_spent(Args, {"337": 360.0, "674": 700.0, "1011": 1010.0, "1348": 1315.0}, 2022)
@@ -173,6 +173,9 @@ def test_camera_curve_stops_after_the_last_checkpoint_its_budget_mark_can_use():
     assert not cc._budget_spent(Args, {"337": 320.0, "674": 615.0, "1011": 905.0, "1348": 1220.0, "1685": 1505.0}, 2022)
     Args.budget_minutes = 45  # a longer budget resumes the same run
     assert not cc._budget_spent(Args, {"337": 360.0, "674": 700.0, "1011": 1010.0, "1348": 1315.0, "1685": 1640.0}, 3033)
+    Args.budget_minutes, Args.stop_minutes = 60, 20  # the first 20 minutes of a 60-minute schedule
+    assert not cc._budget_spent(Args, {"337": 330.0, "674": 660.0}, 6066)
+    assert cc._budget_spent(Args, {"337": 330.0, "674": 660.0, "1011": 990.0}, 6066)  # the next, 22 min, is past 21
 
 
 @pytest.mark.parametrize("policy, frames", [("viper_lr3e-4_cos", 10), ("viper_h2_lr3e-4_cos", 4), ("viper_h1_lr3e-4_cos", 2)])

@@ -112,6 +112,13 @@ POLICIES = {
         "flags": [PIXELS_PRESET, *LR_3E4, *VIPER_COSINE, BF16],
         "s_per_step": 1.6,
     },
+    # `viper_lr3e-4_cos_bf16` with eval-mode target features (`image_target_batch_norm="running"`):
+    # eq. 5's target frames normalised with the running statistics instead of their own batch's, which
+    # also stops the second running-statistics update per step. What is learnt changes: an ablation.
+    "viper_lr3e-4_cos_bf16_bnrun": {
+        "flags": [PIXELS_PRESET, *LR_3E4, *VIPER_COSINE, BF16, "--policy.image_target_batch_norm=running"],
+        "s_per_step": 1.6,
+    },
     # Fewer camera frames per window (issue 32's per-sample cost), `viper_lr3e-4_cos` otherwise: a
     # window encodes 10 frames at the preset (history t-40..t, targets t+10..t+50), 4 with two history
     # frames (t-40, t) and targets t+25, t+50, 2 with the current frame and one target at t+50 (ACT

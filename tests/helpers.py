@@ -77,11 +77,12 @@ def random_training_batch(cfg: ViperConfig, batch_size=2, generator=None) -> dic
         f"{ACTION}_is_pad": torch.zeros(batch_size, len(cfg.action_delta_indices), dtype=torch.bool),
     }
     for key, ft in cfg.image_features.items():
-        t = len(cfg.image_observation_delta_indices)
+        t = len(cfg.extero_delta_indices)
         batch[key] = torch.randn(batch_size, t, *ft.shape, generator=g)
         batch[f"{key}_is_pad"] = torch.zeros(batch_size, t, dtype=torch.bool)
     if cfg.env_state_feature is not None:
         e = cfg.env_state_feature.shape[0]
-        batch[OBS_ENV_STATE] = torch.randn(batch_size, w, e, generator=g)
-        batch[f"{OBS_ENV_STATE}_is_pad"] = torch.zeros(batch_size, w, dtype=torch.bool)
+        t = len(cfg.extero_delta_indices)
+        batch[OBS_ENV_STATE] = torch.randn(batch_size, t, e, generator=g)
+        batch[f"{OBS_ENV_STATE}_is_pad"] = torch.zeros(batch_size, t, dtype=torch.bool)
     return batch

@@ -188,5 +188,5 @@ def test_camera_curve_recipes_with_fewer_history_frames_read_fewer_camera_frames
     cc = load("camera_curve")
     flags = [f.replace("--policy.", "--", 1) for f in cc.POLICIES[policy]["flags"] if f.startswith("--policy.")]
     config = draccus.parse(ViperConfig, args=flags)
-    assert len(config.image_observation_delta_indices) == frames
+    assert len(config.extero_delta_indices) == frames
     assert len(config.image_target_steps) <= config.image_history_frames

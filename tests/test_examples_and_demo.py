@@ -73,7 +73,7 @@ def test_train_from_python_example_gets_the_sparse_camera_window(tmp_path):
     meta = LeRobotDataset(example.REPO_ID, root=root).meta
     cfg = example.make_config(meta)
     ds = example.make_dataset(cfg, root, meta)
-    assert len(ds.delta_timestamps[IMG]) == len(cfg.image_observation_delta_indices) == 10
+    assert len(ds.delta_timestamps[IMG]) == len(cfg.extero_delta_indices) == 10
     assert len(ds.delta_timestamps["observation.state"]) == len(cfg.state_observation_delta_indices) == 100
     assert ds[60][IMG].shape[0] == 10
 

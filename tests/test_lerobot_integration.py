@@ -1,5 +1,6 @@
 """Viper inside real LeRobot: plugin discovery, data windows, lerobot-train, checkpoints."""
 
+import dataclasses
 import json
 import sys
 
@@ -11,7 +12,6 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from lerobot_policy_viper import compat_lerobot
 from lerobot_policy_viper.modeling_viper import ViperPolicy
 from lerobot_policy_viper.processor_viper import make_viper_pre_post_processors
 
@@ -40,43 +40,37 @@ print("OK", type(cfg).__name__, type(pre).__name__, len(pre.steps), len(post.ste
 
 
 # ------------------------------------------------------------------------------ data windows
-def test_compat_gives_per_modality_windows(tiny_dataset_root):
-    cfg = small_config(env_dim=7)
-    meta = LeRobotDataset(repo_id="local/tiny", root=tiny_dataset_root).meta
-    assert compat_lerobot.needs_patch("0.6.1") and not compat_lerobot.needs_patch("0.7.0")
-    delta = resolve_delta_timestamps(cfg, meta)  # the patched function, as lerobot-train sees it
-    assert resolve_delta_timestamps is not compat_lerobot.lerobot_resolver()
+@pytest.mark.parametrize("with_images", [True, False])
+def test_lerobots_resolver_gives_viper_per_modality_windows(tmp_path, tiny_dataset_root, with_images):
+    """LeRobot's own resolver, unpatched: the dense proprio window for the state, the sparse
+    exteroceptive window for the camera or (state-only datasets) the environment state."""
+    root = tiny_dataset_root
+    if not with_images:
+        root = tmp_path / "state_only"
+        make_tiny_dataset(root, n_episodes=1, with_images=False)
+    cfg = small_config(env_dim=None if with_images else 7, image=(3, 64, 96) if with_images else None)
+    meta = LeRobotDataset(repo_id="local/tiny", root=root).meta
+    delta = resolve_delta_timestamps(cfg, meta)
+    assert getattr(resolve_delta_timestamps, "__module__", "") == "lerobot.datasets.factory"
     fps = meta.fps
-    assert [round(t * fps) for t in delta[IMG]] == cfg.image_observation_delta_indices
+    extero = IMG if with_images else OBS_ENV_STATE
+    assert [round(t * fps) for t in delta[extero]] == cfg.extero_delta_indices
+    assert len(cfg.extero_delta_indices) == cfg.image_history_frames + len(cfg.image_target_steps)
     assert [round(t * fps) for t in delta[OBS_STATE]] == cfg.state_observation_delta_indices
-    assert [round(t * fps) for t in delta[OBS_ENV_STATE]] == cfg.observation_delta_indices
     assert [round(t * fps) for t in delta[ACTION]] == cfg.action_delta_indices
-    original = compat_lerobot.lerobot_resolver()(cfg, meta)  # LeRobot 0.6.1's own
-    assert len(original[IMG]) == len(cfg.state_observation_delta_indices)
+    assert cfg.delta_timestamps(meta) == delta
 
 
-def test_compat_leaves_other_policies_unchanged(tiny_dataset_root):
-    from lerobot.policies.act.configuration_act import ACTConfig
-    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
-
-    meta = LeRobotDataset(repo_id="local/tiny", root=tiny_dataset_root).meta
-    for cfg in (ACTConfig(device="cpu"), DiffusionConfig(device="cpu")):
-        assert compat_lerobot.resolve_delta_timestamps(cfg, meta) == compat_lerobot.lerobot_resolver()(cfg, meta)
-
-
-def test_dense_and_sparse_windows_give_the_same_loss(tiny_dataset_root):
-    """Without the compat module training is only slower: the model picks its frames itself."""
-    torch.manual_seed(0)
+def test_a_window_not_built_from_the_policys_indices_is_refused(tiny_dataset_root):
     policy = ViperPolicy(small_config())
     meta = LeRobotDataset(repo_id="local/tiny", root=tiny_dataset_root).meta
+    dense = {k: [i / meta.fps for i in policy.config.state_observation_delta_indices] for k in (IMG, OBS_STATE)}
+    dense[ACTION] = [i / meta.fps for i in policy.config.action_delta_indices]
+    ds = LeRobotDataset(repo_id="local/tiny", root=tiny_dataset_root, delta_timestamps=dense)
     pre, _ = make_viper_pre_post_processors(policy.config, meta.stats)
-    losses = []
-    for delta in (resolve_delta_timestamps(policy.config, meta),
-                  compat_lerobot.lerobot_resolver()(policy.config, meta)):
-        ds = LeRobotDataset(repo_id="local/tiny", root=tiny_dataset_root, delta_timestamps=delta)
-        batch = pre(torch.utils.data.default_collate([ds[5], ds[47]]))
-        losses.append(policy.forward(batch)[1])
-    assert losses[0] == pytest.approx(losses[1], rel=1e-5)
+    batch = pre(torch.utils.data.default_collate([ds[5]]))
+    with pytest.raises(ValueError, match=r"exteroceptive window of 5 frames .* got 18"):
+        policy.forward(batch)
 
 
 @pytest.mark.parametrize("t", [0, 4, 25])
@@ -110,7 +104,8 @@ def test_exact_save_load_round_trip(tmp_path):
     policy = ViperPolicy(small_config(env_dim=7)).eval()
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = ViperPolicy.from_pretrained(tmp_path / "ckpt")
-    assert loaded.config == policy.config
+    assert loaded.config.pretrained_path == tmp_path / "ckpt"  # LeRobot records where it loaded from
+    assert dataclasses.replace(loaded.config, pretrained_path=None) == policy.config
     for (k1, v1), (k2, v2) in zip(policy.state_dict().items(), loaded.state_dict().items(), strict=True):
         assert k1 == k2 and torch.equal(v1, v2), k1
     obs = {OBS_STATE: torch.randn(1, 14), IMG: torch.randn(1, *policy.config.image_features[IMG].shape)}
@@ -152,7 +147,7 @@ def test_lerobot_train_cli_writes_a_checkpoint_that_loads_and_acts(tmp_path, tin
     run([BIN / "lerobot-train", "--dataset.repo_id=local/tiny", f"--dataset.root={root}",
          "--policy.type=viper", *small_cli_flags({"windows_per_sample": 2} if mode == "image_2_windows" else None),
          "--steps=4", "--batch_size=2", "--num_workers=0",
-         "--save_freq=4", "--log_freq=2", f"--output_dir={out}", "--wandb.enable=false"])
+         "--save_freq=4", "--log_freq=2", f"--output_dir={out}", "--trackio.enable=false"])
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     assert (ckpt / "model.safetensors").is_file() and (ckpt / "config.json").is_file()
 

@@ -195,7 +195,7 @@ def test_fewer_history_frames_train_and_act_from_the_cache(frames, stride, targe
     cfg = policy.config
     loss, info = policy.forward(random_training_batch(cfg))
     assert torch.isfinite(loss) and info["extero_mse"] > 0
-    assert len(cfg.image_observation_delta_indices) == frames + len(targets)
+    assert len(cfg.extero_delta_indices) == frames + len(targets)
     policy.eval()
     g = torch.Generator().manual_seed(5)
     observations = [observation(cfg, g) for _ in range(cfg.image_history_stride + 2)]

@@ -28,7 +28,7 @@ def sample(cfg, ep: dict, t: int) -> dict[str, torch.Tensor]:
               OBS_ENV_STATE: cfg.observation_delta_indices}
     out = {}
     for key, values in ep.items():
-        idx = torch.tensor([t + d for d in deltas.get(key, cfg.image_observation_delta_indices)])
+        idx = torch.tensor([t + d for d in deltas.get(key, cfg.extero_delta_indices)])
         out[key] = values[idx.clamp(0, length - 1)][None]
         out[f"{key}_is_pad"] = ((idx < 0) | (idx >= length))[None]
     return out
@@ -82,7 +82,7 @@ def test_each_distinct_frame_goes_through_the_backbone_once():
         hist = {o + s for o in cfg.image_history_offsets for s in cfg.window_shifts}
         targets = {k + s for k in cfg.image_target_steps for s in cfg.window_shifts}
         assert [n for gg, n in calls if gg == g] == [len(hist), len(targets - hist)]
-    assert len(policy.config.image_observation_delta_indices) == len(hist | targets)
+    assert len(policy.config.extero_delta_indices) == len(hist | targets)
 
 
 def test_a_shared_target_is_the_detached_history_feature():
@@ -120,8 +120,8 @@ def test_windows_per_sample_extends_the_data_windows_and_is_validated():
     assert cfg.window_shifts == [0, s, 2 * s]
     assert cfg.action_delta_indices == list(range(cfg.horizon + 2 * s))
     assert cfg.state_observation_delta_indices[-1] == cfg.horizon + 2 * s
-    assert cfg.image_observation_delta_indices == sorted(set(cfg.image_observation_delta_indices))
-    assert small_config().image_observation_delta_indices == small_config().image_history_offsets + list(
+    assert cfg.extero_delta_indices == sorted(set(cfg.extero_delta_indices))
+    assert small_config().extero_delta_indices == small_config().image_history_offsets + list(
         small_config().image_target_steps)
     with pytest.raises(ValueError, match="windows_per_sample.*0"):
         small_config(windows_per_sample=0)

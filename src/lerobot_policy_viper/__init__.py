@@ -12,11 +12,9 @@ warning becomes one line (`compat_lerobot.quiet_torchcodec_fallback`).
 Viper behind LeRobot's async policy server: `viper-policy-server` (`deploy.policy_server`).
 """
 
-from . import compat_lerobot, frame_cache, window_cache
+from . import frame_cache, window_cache
 from .configuration_viper import ViperConfig
 
-compat_lerobot.install()
-compat_lerobot.quiet_torchcodec_fallback()
 window_cache.install()
 frame_cache.install()
 

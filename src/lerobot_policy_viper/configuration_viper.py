@@ -399,9 +399,10 @@ class ViperConfig(PreTrainedConfig):
         return [j * self.image_history_stride for j in range(self.windows_per_sample)]
 
     @property
-    def image_observation_delta_indices(self) -> list[int]:
-        """Camera frames the model uses: history frames, then future target frames (of every
-        training window of a sample, each distinct frame once, in time order)."""
+    def extero_delta_indices(self) -> list[int]:
+        """Exteroceptive frames the model uses (camera frames, or environment states): history
+        frames, then future target frames, of every training window of a sample, each distinct
+        frame once, in time order."""
         frames = self.image_history_offsets + list(self.image_target_steps)
         return sorted({o + shift for o in frames for shift in self.window_shifts})
 
@@ -413,19 +414,16 @@ class ViperConfig(PreTrainedConfig):
 
     @property
     def observation_delta_indices(self) -> list[int]:
-        # LeRobot 0.6.1 applies this one list to every `observation.*` key; LeRobot's main branch
-        # (and our compat module) use it only for keys other than the state and cameras, i.e. the
-        # environment state. The dense window is right for all keys, just slow for cameras.
-        return self.state_observation_delta_indices
+        # LeRobot gives `state_observation_delta_indices` to `observation.state` and this list to
+        # every other `observation.*` key: the cameras and the environment state, whichever the
+        # dataset has. (An `extero_delta_indices` would make LeRobot refuse a dataset
+        # without a camera, and the policy's features are unknown when the dataset is built.)
+        return self.extero_delta_indices
 
     def delta_timestamps(self, ds_meta, rename_map: dict[str, str] | None = None) -> dict[str, list[float]]:
-        """The `delta_timestamps` of a `LeRobotDataset` for this policy (per-modality windows).
-
-        Use this in your own training code: `LeRobotDataset(..., delta_timestamps=cfg.delta_timestamps(meta))`.
-        It does not depend on whether `lerobot.datasets.factory.resolve_delta_timestamps` was
-        imported before or after the plugin (`compat_lerobot` patches that name at import).
-        """
-        from .compat_lerobot import resolve_delta_timestamps
+        """The `delta_timestamps` of a `LeRobotDataset` for this policy (per-modality windows),
+        from LeRobot's own resolver: `LeRobotDataset(..., delta_timestamps=cfg.delta_timestamps(meta))`."""
+        from lerobot.datasets.factory import resolve_delta_timestamps
 
         return resolve_delta_timestamps(self, ds_meta, rename_map)
 

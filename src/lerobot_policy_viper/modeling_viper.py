@@ -17,9 +17,10 @@ import torch
 import torch.nn.functional as F  # noqa: N812
 import torchvision
 from lerobot.policies.act.modeling_act import ACTSinusoidalPositionEmbedding2d, ACTTemporalEnsembler
+from lerobot.policies.checkpoint import SafetensorsCheckpoint
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
-from safetensors.torch import load_file
+from lerobot.utils.device_utils import resolve_safetensors_device
 from torch import Tensor, nn
 from torchvision.models._utils import IntermediateLayerGetter
 from torchvision.ops.misc import FrozenBatchNorm2d
@@ -467,14 +468,13 @@ class ViperPolicy(PreTrainedPolicy):
             self.model.backbone.to(memory_format=layout)
             self._backbone_layout = layout
 
-    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
-        """Save with the backbone's weights in the default layout, whatever the mode."""
-        if state_dict is not None:
-            state_dict = {k: v.contiguous() for k, v in state_dict.items()}
+    def _save_pretrained(self, save_directory: Path) -> None:
+        """Save with the backbone's weights in the default layout, whatever the mode
+        (safetensors refuses the non-contiguous tensors of a channels-last layout)."""
         layout = self._backbone_layout
         self._set_backbone_layout(torch.contiguous_format)
         try:
-            super()._save_pretrained(save_directory, state_dict=state_dict)
+            super()._save_pretrained(save_directory)
         finally:
             self._set_backbone_layout(layout)
 
@@ -689,12 +689,13 @@ class ViperPolicy(PreTrainedPolicy):
         return hub.push_policy(self, repo_id, train_config, dataset_meta, private)
 
     @classmethod
-    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+    def _load_checkpoint(cls, model, checkpoint: SafetensorsCheckpoint, map_location: str, strict: bool):
         """Load weights, refusing any checkpoint that does not match the config exactly."""
+        where = Path(checkpoint.files[0]).parent
         try:
-            state_dict = load_file(model_file, device=str(map_location) if map_location else "cpu")
+            state_dict = checkpoint.load_state_dict(resolve_safetensors_device(map_location or "cpu"))
         except Exception as e:  # corrupt or truncated file
-            raise ValueError(f"Cannot read Viper weights from {model_file}: {e}") from e
+            raise ValueError(f"Cannot read Viper weights from {where}: {e}") from e
         expected = model.state_dict()
         missing = sorted(set(expected) - set(state_dict))
         unexpected = sorted(set(state_dict) - set(expected))
@@ -705,7 +706,7 @@ class ViperPolicy(PreTrainedPolicy):
         ]
         if missing or unexpected or mismatched:
             raise ValueError(
-                f"Viper checkpoint {Path(model_file).parent} does not match its config: "
+                f"Viper checkpoint {where} does not match its config: "
                 f"missing={missing[:10]} unexpected={unexpected[:10]} shape_mismatch={mismatched[:10]}"
             )
         model.load_state_dict(state_dict, strict=True)
@@ -758,21 +759,14 @@ def window_positions(config: ViperConfig, length: int) -> tuple[Tensor, Tensor]:
     """Positions (g, F) of every training window's history frames and (g, M) of its sparse
     targets inside a sample's exteroceptive window (window j: offsets and targets + shift j).
 
-    The window is either the sparse one asked for by `image_observation_delta_indices`
-    (every distinct frame once, in time order) or the dense one of
-    `state_observation_delta_indices` (what LeRobot 0.6.1 gives every key without the compat module).
+    The window is the one `extero_delta_indices` asks for (every distinct frame once, in time order).
     """
-    sparse = config.image_observation_delta_indices
-    dense = config.state_observation_delta_indices
-    if length == len(sparse):
-        position = {o: i for i, o in enumerate(sparse)}.__getitem__
-    elif length == len(dense):
-        position = (config.proprio_history - 1).__add__
-    else:
+    window = config.extero_delta_indices
+    if length != len(window):
         raise ValueError(
-            f"Expected an exteroceptive window of {len(sparse)} frames {sparse} or {len(dense)} dense "
-            f"frames, got {length}."
-        )
+            f"Expected an exteroceptive window of {len(window)} frames (delta indices {window}), got {length}: "
+            "build the dataset with the policy's delta timestamps (`config.delta_timestamps(meta)`).")
+    position = {o: i for i, o in enumerate(window)}.__getitem__
     shifts = config.window_shifts
     hist = [[position(o + s) for o in config.image_history_offsets] for s in shifts]
     target = [[position(k + s) for k in config.image_target_steps] for s in shifts]

@@ -104,7 +104,7 @@ def random_batch(policy, batch_size: int) -> dict[str, torch.Tensor]:
     s, a = cfg.robot_state_feature.shape[0], cfg.action_feature.shape[0]
     horizon = len(cfg.action_delta_indices)
     state_t = len(cfg.state_observation_delta_indices) if cfg.type == "viper" else None
-    image_t = len(cfg.image_observation_delta_indices) if cfg.type == "viper" else None
+    image_t = len(cfg.extero_delta_indices) if cfg.type == "viper" else None
 
     def window(t, *shape):
         return torch.randn(batch_size, *((t,) if t else ()), *shape, generator=g)

@@ -100,7 +100,7 @@ def observation(image, generator) -> dict:
 def train_batch(policy, batch_size, image, device="cpu"):
     cfg, g = policy.config, torch.Generator().manual_seed(0)
     if cfg.type == "viper":
-        t_state, t_img, n_act = len(cfg.state_observation_delta_indices), len(cfg.image_observation_delta_indices), len(cfg.action_delta_indices)
+        t_state, t_img, n_act = len(cfg.state_observation_delta_indices), len(cfg.extero_delta_indices), len(cfg.action_delta_indices)
     else:
         t_state, t_img, n_act = None, None, cfg.chunk_size
     def window(t, *shape):

@@ -1,6 +1,7 @@
 """What data loading costs the demo's training (`make demo`: configs/viper_cpu_state.json, the real
-lerobot-train, or any `--config`): the plugin's window and frame caches against LeRobot 0.6.1's
-own reader and decoder (`LEROBOT_POLICY_VIPER_WINDOW_CACHE=0`, `LEROBOT_POLICY_VIPER_FRAME_CACHE=0`),
+lerobot-train, or any `--config`): the plugin's window and frame caches (where installed: each
+installs only where the installed LeRobot reads the way it implements) against LeRobot's own
+(batched) reader and decoder (`LEROBOT_POLICY_VIPER_WINDOW_CACHE=0`, `LEROBOT_POLICY_VIPER_FRAME_CACHE=0`),
 each with no loader workers and with two, run after one another in one invocation, the order alternating between repeats, so that
 they compare as ratios on the same machine state.
 
@@ -14,7 +15,9 @@ cost, because they run beside the training step on the same cores and slow it in
 data share of a step at W workers is measured as 1 - updt_s(0 workers) / step_s(W), the part of a
 step that a step without any concurrent loading would not spend (`data_share_pct`). Needs a
 recorded dataset of the config's inputs (`make demo`, or `viper-record --task TransferCube-v0
---episodes 50 [--image-size 96x128]`).
+--episodes 50 [--image-size 96x128]`). With no workers, `data_s` is the whole data cost of a step
+and `data_s_share_pct` = data_s / step_s says so directly. The result records the load average and
+the busiest other processes before and after (`shared_with`): other work on the cores moves both.
 """
 
 import argparse
@@ -32,6 +35,14 @@ from lerobot_policy_viper.bench.runner import logged_meters
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 CONFIG = ROOT / "configs" / "viper_cpu_state.json"
+
+
+def shared_with() -> dict:
+    """The load average and the busiest processes (not this one) right now: what else ran."""
+    ps = subprocess.run(["ps", "-eo", "pid,pcpu,etime,args", "--sort=-pcpu"], capture_output=True, text=True).stdout
+    mine = str(os.getpid())
+    busy = [line.strip()[:160] for line in ps.splitlines()[1:] if line.split()[0] != mine][:6]
+    return {"loadavg": [round(x, 2) for x in os.getloadavg()], "busiest": busy}
 
 
 def train(config: Path, data: Path, steps: int, cache: bool, workers: int, log_freq: int = 25) -> dict:
@@ -68,6 +79,7 @@ def summarise(runs: list[dict]) -> dict:
             if not same:
                 continue
             row = {k: round(statistics.mean(r[k] for r in same), 4) for k in ("updt_s", "data_s", "step_s", "wall_s")}
+            row["data_s_share_pct"] = round(100 * row["data_s"] / row["step_s"], 1)
             if base:
                 row["data_share_pct"] = round(100 * (1 - statistics.mean(base) / row["step_s"]), 1)
             rows[f"{'cache' if cache else 'lerobot_reader'}/workers{workers}"] = row
@@ -93,13 +105,14 @@ def main() -> None:
     from lerobot_policy_viper.bench.runner import commit
 
     configs = [(cache, w) for cache in ((True,) if args.no_reader else (True, False)) for w in args.workers]
-    runs = []
+    runs, before = [], shared_with()
     for i in range(args.repeats):
         for cache, workers in (configs if i % 2 == 0 else configs[::-1]):
             runs.append(train(args.config.resolve(), args.data, args.steps, cache, workers))
             print(runs[-1], flush=True)
     summary = {"command": "benchmarks/bench_demo_train.py " + " ".join(sys.argv[1:]).replace(str(ROOT) + "/", ""),
                "config": str(args.config.resolve().relative_to(ROOT)), "note": args.note, "machine": machine(), "commit": commit(),
+               "shared_with": {"before": before, "after": shared_with()},
                "summary": summarise(runs), "runs": runs}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(summary, indent=1) + "\n")

@@ -1,13 +1,15 @@
-"""The in-memory window cache returns exactly what LeRobot 0.6.1's reader returns."""
+"""The in-memory window cache returns exactly what LeRobot's own (batched) reader returns, and
+installs only where LeRobot's reader reads windows the way the cache implements."""
 
 import pytest
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.datasets.dataset_reader import DatasetReader
+from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from lerobot_policy_viper import compat_lerobot, window_cache
+from lerobot_policy_viper import window_cache
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
 
@@ -19,12 +21,15 @@ def viper_windows(ds_meta, image_size=(32, 48)):
     cfg = ViperConfig(input_features=inputs, output_features={ACTION: PolicyFeature(FeatureType.ACTION, (14,))},
                       device="cpu", horizon=10, proprio_history=10, image_history_frames=3, image_history_stride=4,
                       image_target_steps=(5, 10), n_action_steps=1)
-    return compat_lerobot.resolve_delta_timestamps(cfg, ds_meta)
+    return resolve_delta_timestamps(cfg, ds_meta)  # LeRobot's per-modality windows
 
 
 def all_items(root, delta, episodes=None):
+    """Every item one at a time, then a shuffled batch with repeats the way a DataLoader asks
+    (`__getitems__`: one batched read for all of them)."""
     ds = LeRobotDataset(repo_id="local/synthetic", root=root, delta_timestamps=delta, episodes=episodes)
-    return [ds[i] for i in range(len(ds))]
+    order = torch.randperm(len(ds), generator=torch.Generator().manual_seed(0)).tolist()
+    return [ds[i] for i in range(len(ds))] + ds.__getitems__(order + order[:5])
 
 
 def assert_same(cached, lerobots):
@@ -99,11 +104,24 @@ def test_large_columns_are_not_cached(tmp_path, monkeypatch):
     _compare(tmp_path / "ds", viper_windows(meta, None))  # the state window through LeRobot's path
 
 
-def test_version_gate_and_switch(monkeypatch, lerobot_reader):
-    assert not window_cache.install("0.7.0")
-    assert not window_cache.needs_patch("1.0.0") and window_cache.needs_patch("0.6.1")
+def test_behaviour_gate_and_switch(monkeypatch, lerobot_reader, caplog):
+    """The cache installs only over a reader whose window queries take the batched lists it
+    implements; any other reader is left alone, with the reason logged."""
+    assert window_cache.unsupported_reason() is None  # the installed LeRobot's batched reads
+
+    class PerItemReader:  # LeRobot 0.6's per-item queries
+        def _query_hf_dataset(self, query_indices): ...
+        def _get_query_timestamps(self, current_ts, query_indices=None): ...
+
+    assert "_query_hf_dataset" in window_cache.unsupported_reason(PerItemReader)
+    monkeypatch.setattr(DatasetReader, "_query_hf_dataset", PerItemReader._query_hf_dataset)
+    with caplog.at_level("WARNING"):
+        assert not window_cache.install()
+    assert "window cache not installed" in caplog.text
+    assert DatasetReader._query_hf_dataset is PerItemReader._query_hf_dataset
+    monkeypatch.undo()
     monkeypatch.setenv(window_cache.ENV_SWITCH, "0")
-    assert not window_cache.install("0.6.1")
+    assert not window_cache.install()
     assert not getattr(DatasetReader._query_hf_dataset, "_viper_window_cache", False)
 
 
@@ -154,7 +172,7 @@ def test_lerobot_train_workers_serve_windows_from_the_cache(tmp_path):
         m.setitem(helpers.SUBPROCESS_ENV, window_cache.ENV_TRACE, str(trace))
         run([BIN / "lerobot-train", "--dataset.repo_id=local/tiny", f"--dataset.root={tmp_path / 'ds'}",
              "--policy.type=viper", *small_cli_flags(), "--steps=6", "--batch_size=4", "--num_workers=2",
-             "--save_freq=6", "--log_freq=3", f"--output_dir={tmp_path / 'train'}", "--wandb.enable=false"])
+             "--save_freq=6", "--log_freq=3", f"--output_dir={tmp_path / 'train'}", "--trackio.enable=false"])
     served = [json.loads(p.read_text()) for p in trace.glob("*.json")]
     workers = [s for s in served if s["process"] != "MainProcess"]
     assert len(workers) == 2, served

@@ -28,9 +28,6 @@ import os
 
 import torch
 
-from .compat_lerobot import in_series
-
-PATCHED_VERSIONS = ("0.6",)  # release series whose DatasetReader queries windows row by row
 MAX_COLUMN_BYTES = 2**30  # a column is cached only if it takes at most this much memory
 NUMERIC_DTYPES = ("float32", "float64", "int64", "int32", "int16", "int8", "uint8", "bool")
 ENV_SWITCH = "LEROBOT_POLICY_VIPER_WINDOW_CACHE"
@@ -58,7 +55,9 @@ class ColumnCache:
     def column(self, key: str) -> torch.Tensor | None:
         if key not in self.columns:
             # LeRobot's own formatting (hf_transform_to_torch) of every row, stacked once.
-            self.columns[key] = torch.stack(self.hf_dataset[key][:]) if self.cacheable(key) else None
+            # (through a one-column view: `hf_dataset[key]` would decode whole rows, images included).
+            self.columns[key] = (torch.stack(self.hf_dataset.select_columns(key)[:][key]) if self.cacheable(key)
+                                 else None)
         return self.columns[key]
 
 
@@ -89,42 +88,71 @@ def _trace_served() -> None:
             json.dump({"pid": os.getpid(), "process": multiprocessing.current_process().name}, f)
 
 
-def query_hf_dataset(original, reader, query_indices: dict[str, list[int]]) -> dict:
-    """`DatasetReader._query_hf_dataset` with cached columns; other keys go to `original`."""
+def query_hf_dataset(original, reader, query_indices_per_item: list[dict[str, list[int]] | None]) -> list[dict]:
+    """`DatasetReader._query_hf_dataset` (batched: one query dict, or None, per item) with cached
+    columns; the keys no column serves go to `original`, in one batched call."""
     _trace_served()
-    cache, result, rest = columns_of(reader), {}, {}
+    cache = columns_of(reader)
     video_keys = set(reader._meta.video_keys)  # a property that rebuilds its list on every access
-    for key, indices in query_indices.items():
-        if key in video_keys:
-            continue
-        column = cache.column(key)
-        if column is None:
-            rest[key] = indices
-        else:
-            result[key] = column[_relative(reader, indices)]
-    if rest:
-        result.update(original(reader, rest))
-    return result
+    results, rests = [], []
+    for query_indices in query_indices_per_item:
+        result, rest = {}, {}
+        for key, indices in (query_indices or {}).items():
+            if key in video_keys:
+                continue
+            column = cache.column(key)
+            if column is None:
+                rest[key] = indices
+            else:
+                result[key] = column[_relative(reader, indices)]
+        results.append(result)
+        rests.append(rest)
+    if any(rests):
+        for result, rest in zip(results, original(reader, [r or None for r in rests]), strict=True):
+            result.update(rest)
+    return results
 
 
-def get_query_timestamps(original, reader, current_ts: float, query_indices: dict | None = None) -> dict:
-    """`DatasetReader._get_query_timestamps` reading the cached timestamp column."""
+def get_query_timestamps(original, reader, current_ts: list[float],
+                         query_indices_per_item: list[dict[str, list[int]] | None]) -> list[dict]:
+    """`DatasetReader._get_query_timestamps` (batched) reading the cached timestamp column."""
     timestamps = columns_of(reader).column("timestamp")
-    if timestamps is None or query_indices is None:
-        return original(reader, current_ts, query_indices)
-    return {
-        key: timestamps[_relative(reader, query_indices[key])].tolist() if key in query_indices else [current_ts]
-        for key in reader._meta.video_keys
-    }
+    if timestamps is None:
+        return original(reader, current_ts, query_indices_per_item)
+    video_keys = reader._meta.video_keys
+    return [
+        {key: timestamps[_relative(reader, q[key])].tolist() if q is not None and key in q else [current_ts[i]]
+         for key in video_keys}
+        for i, q in enumerate(query_indices_per_item)
+    ]
 
 
-def needs_patch(version: str) -> bool:
-    return in_series(version, PATCHED_VERSIONS)
+# The methods the cache replaces, with the parameters it implements (LeRobot 0.7's batched reads).
+REPLACED = {"_query_hf_dataset": ("self", "query_indices_per_item"),
+            "_get_query_timestamps": ("self", "current_ts", "query_indices_per_item")}
+
+
+def unsupported_reason(reader_cls=None) -> str | None:
+    """Why the installed LeRobot's `DatasetReader` is not the one this cache implements (None if
+    it is): each replaced method must take the batched parameters of `REPLACED`."""
+    import inspect
+
+    if reader_cls is None:
+        from lerobot.datasets.dataset_reader import DatasetReader as reader_cls
+    for name, params in REPLACED.items():
+        method = getattr(reader_cls, name, None)
+        method = getattr(method, "original", method)  # ours, installed before: check what it wraps
+        if method is None:
+            return f"DatasetReader.{name} does not exist"
+        found = tuple(inspect.signature(method).parameters)
+        if found != params:
+            return f"DatasetReader.{name}{found} is not {name}{params}, the batched read the cache implements"
+    return None
 
 
 def _install_in_worker() -> None:
     """What unpickling a `WorkerHook` runs: the window and frame caches in this process too
-    (version-gated and switchable as their `install`s). Returns None, the value the unpickled
+    (checked and switchable as their `install`s). Returns None, the value the unpickled
     reader's hook attribute gets."""
     from . import frame_cache
 
@@ -165,12 +193,15 @@ def _patched(replacement, current, mark: str = _MARK):
     return method
 
 
-def install(version: str | None = None) -> bool:
-    """Serve LeRobot's window queries from in-memory columns if its version needs it and
-    `LEROBOT_POLICY_VIPER_WINDOW_CACHE` is not "0"; True if active."""
-    import lerobot
-
-    if os.environ.get(ENV_SWITCH, "1") == "0" or not needs_patch(version or lerobot.__version__):
+def install() -> bool:
+    """Serve LeRobot's window queries from in-memory columns if its `DatasetReader` reads them the
+    way the cache implements (`unsupported_reason`; otherwise it logs why and leaves LeRobot's
+    reader alone) and `LEROBOT_POLICY_VIPER_WINDOW_CACHE` is not "0"; True if active."""
+    if os.environ.get(ENV_SWITCH, "1") == "0":
+        return False
+    reason = unsupported_reason()
+    if reason is not None:
+        logging.getLogger(__name__).warning("lerobot_policy_viper: window cache not installed: %s", reason)
         return False
     from lerobot.datasets.dataset_reader import DatasetReader
 
@@ -181,7 +212,7 @@ def install(version: str | None = None) -> bool:
     current = vars(DatasetReader).get("__getstate__")  # None: pickled through object's default
     if not getattr(current, _MARK, False):
         DatasetReader.__getstate__ = _patched(reader_state, current)
-    logging.debug("lerobot_policy_viper: in-memory window cache installed for LeRobot %s", lerobot.__version__)
+    logging.debug("lerobot_policy_viper: in-memory window cache installed")
     return True
 
 

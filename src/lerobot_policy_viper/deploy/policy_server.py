@@ -1,140 +1,156 @@
-"""LeRobot's asynchronous policy server, able to serve Viper.
+"""`viper-policy-server`: a Viper checkpoint served over LeRobot 0.7.1's remote inference.
 
-    viper-policy-server --host=127.0.0.1 --port=8080 --fps=30
-    python -m lerobot.async_inference.robot_client --policy_type=viper \\
-        --pretrained_name_or_path=<checkpoint> --actions_per_chunk=20 --robot.type=... \\
-        --server_address=127.0.0.1:8080 --fps=30
+    viper-policy-server --deployment=viper --model.repo_or_path=<checkpoint> --model.device=cpu \\
+        --semantics=viper_mock/joint_positions --execution.action_fps=30 \\
+        --zenoh.listen_endpoints='[tcp/127.0.0.1:7447]'
+    lerobot-rollout --strategy.type=base --inference.type=remote --inference.deployment=viper \\
+        --inference.semantics=viper_mock/joint_positions --inference.endpoint=tcp/127.0.0.1:7447 \\
+        --robot.type=viper_mock --fps=30 --duration=10 --task=mock
 
-The flags are LeRobot's own (`PolicyServerConfig`, `RobotClientConfig`). LeRobot 0.6.1's server
-(`lerobot.async_inference.policy_server`) refuses policy types outside its
-`SUPPORTED_POLICIES` and never imports plugins; this server registers "viper" there
-(`compat_lerobot.register_async_policy`, version-gated) and subclasses LeRobot's `PolicyServer`.
+The flags are those of LeRobot's `lerobot-policy-server` (`lerobot.remote_inference.ServerConfig`)
+and the session is LeRobot's (`SessionWorker`, `PolicyServer`, Zenoh + msgpack): any LeRobot
+robot client (`lerobot-rollout --inference.type=remote`) drives it. LeRobot's own server builds
+its current-observation `PolicyRunner` for every policy and refuses Viper (whose plans read
+observation histories); this one builds `runner.ViperRunner`, which places each observation at the
+robot's step (see `runner`). Sessions must use aligned chunks (`--inference.chunk_merge=aligned`,
+the default of `--inference.mode=chunk`).
 
-Histories under sparse observations. The robot client sends an observation only when its
-action queue runs low, stamped with the timestep of the last action it executed, and the server
-runs inference only on some of those. Viper's histories read fixed step offsets (t-49..t for the
-joints, t-40, .., t for the camera), so this server places every observation it receives in
-Viper's histories at its timestep (`ViperPolicy.observe(batch, step)`), and plans at the
-timestep of the observation it runs inference on. A step the client did not send holds the
-latest observation before it (zero-order hold, `StepHistory`). With a client that sends every
-step (`--chunk_size_threshold=1.0`) nothing is held and the plans equal the synchronous loop's.
-Other policy types are served exactly as LeRobot's server serves them.
-
-Failure monitor (off by default): `--failure_monitor=<failure_monitor_<task>.json>` (a combination
-fitted by `viper-stability failure`) attaches `stability.failure_monitor.FailureMonitor` to the
-served Viper policy; it logs one warning line when it raises its alarm, and `failure_alarm` is the
-flag a caller of this server object reads (reset with the policy when a client connects).
+Added to LeRobot's flags:
+- the schema may be left out: `--features` / `--action_feature` default to the checkpoint's inputs
+  and action, with the component names of its training dataset (`meta/info.json` under the
+  `dataset.root` of its `train_config.json`) or `--state_names` / `--action_names`, and
+  `--semantics` as every feature's convention;
+- `--failure_monitor=<failure_monitor_<task>.json>` (off by default; a combination fitted by
+  `viper-stability failure`) attaches `stability.failure_monitor.FailureMonitor` to the served
+  policy; it logs one warning line when it raises its alarm; `ViperRunner.failure_alarm` is the
+  flag (cleared when a session opens).
 """
 
+
+import json
 import logging
-import threading
-from concurrent import futures
-from dataclasses import asdict, dataclass, field
-from pprint import pformat
+import signal
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 
-import draccus
+from lerobot.configs import PreTrainedConfig, parser
+from lerobot.remote_inference import PolicyServer, ServerConfig, artifact_identity
+from lerobot.remote_inference.deployment import resolve_artifact
+from lerobot.utils.constants import ACTION, OBS_STATE
 
-from .. import compat_lerobot
-from ..modeling_viper import ViperPolicy
+from .runner import ViperRunner, ViperSessionWorker, checkpoint_features, warm_up
 
-compat_lerobot.register_async_policy()
+logger = logging.getLogger(__name__)
 
-import grpc  # noqa: E402
-from lerobot.async_inference.configs import PolicyServerConfig  # noqa: E402
-from lerobot.async_inference.helpers import TimedObservation, raw_observation_to_observation  # noqa: E402
-from lerobot.async_inference.policy_server import PolicyServer  # noqa: E402
-from lerobot.transport import services_pb2_grpc  # noqa: E402
+
+def _dataset_names(checkpoint: Path) -> dict[str, list[str]]:
+    """{feature: component names} from the training dataset's meta/info.json, where reachable."""
+    try:
+        train = json.loads((checkpoint / "train_config.json").read_text())
+        root = train.get("dataset", {}).get("root")
+        info = json.loads((Path(root) / "meta" / "info.json").read_text()) if root else {}
+    except (OSError, ValueError):
+        return {}
+    return {k: list(v["names"]) for k, v in info.get("features", {}).items() if isinstance(v.get("names"), list)}
 
 
 @dataclass
-class ViperPolicyServerConfig(PolicyServerConfig):
-    """LeRobot's server flags, and Viper's failure monitor."""
+class ViperServerConfig(ServerConfig):
+    """`lerobot-policy-server`'s configuration, a schema from the checkpoint, and the failure monitor."""
 
+    state_names: list[str] = field(default_factory=list)
+    action_names: list[str] = field(default_factory=list)
     failure_monitor: str | None = field(
         default=None, metadata={"help": "a fitted failure monitor (failure_monitor_<task>.json); off when unset"})
 
-
-class ViperPolicyServer(PolicyServer):
-    """LeRobot's `PolicyServer` that keeps Viper's histories by the observations' timesteps."""
-
-    def __init__(self, config: PolicyServerConfig):
-        super().__init__(config)
-        self._policy_lock = threading.Lock()  # observations and plans come from different gRPC threads
-        self._plan_step: int | None = None
-        self.observations_placed = 0  # since the last client connected
-
-    @property
-    def serves_viper(self) -> bool:
-        return isinstance(self.policy, ViperPolicy)
-
-    def _reset_server(self) -> None:
-        super()._reset_server()
-        self.observations_placed = 0
-        if self.serves_viper:
-            with self._policy_lock:
-                self.policy.reset()
-
-    def SendPolicyInstructions(self, request, context):  # noqa: N802  (LeRobot's gRPC method name)
-        reply = super().SendPolicyInstructions(request, context)
-        path = getattr(self.config, "failure_monitor", None)
-        if path and self.serves_viper:
-            from ..stability.failure_monitor import attach
-
-            attach(self.policy, self.preprocessor, path)
-            self.logger.info(f"Viper failure monitor on ({path})")
-        return reply
-
-    @property
-    def failure_alarm(self) -> bool:
-        """Whether the failure monitor has raised its alarm since the client connected (False when off)."""
-        monitor = getattr(self.policy, "monitor", None)
-        alarm = getattr(monitor, "alarm", False) if monitor is not None else False
-        return bool(alarm is not False and alarm.any()) if hasattr(alarm, "any") else bool(alarm)
-
-    def _enqueue_observation(self, obs: TimedObservation) -> bool:
-        if self.serves_viper:
-            self._observe(obs)
-        return super()._enqueue_observation(obs)
-
-    def _observe(self, obs: TimedObservation) -> None:
-        batch = self.preprocessor(raw_observation_to_observation(
-            obs.get_observation(), self.lerobot_features, self.policy_image_features))
-        with self._policy_lock:
-            try:
-                self.policy.observe(batch, step=obs.get_timestep())
-                self.observations_placed += 1
-            except ValueError as e:  # an observation older than one already placed
-                self.logger.warning(f"Observation #{obs.get_timestep()} not placed in Viper's histories: {e}")
-
-    def _predict_action_chunk(self, observation_t: TimedObservation):
-        self._plan_step = observation_t.get_timestep()
-        return super()._predict_action_chunk(observation_t)
-
-    def _get_action_chunk(self, observation: dict):
-        if not self.serves_viper:
-            return super()._get_action_chunk(observation)
-        with self._policy_lock:  # the observation itself is already in the histories (_enqueue_observation)
-            chunk = self.policy.plan(step=self._plan_step)["action"]
-        return chunk[:, : self.actions_per_chunk, :]
+    def __post_init__(self) -> None:
+        if (not self.features or self.action_feature is None) and self.model.repo_or_path and self.semantics:
+            path = resolve_artifact(self.model.repo_or_path, self.model.revision)
+            policy_cfg = PreTrainedConfig.from_pretrained(path)
+            names = _dataset_names(path)
+            state = self.state_names or names.get(OBS_STATE, [])
+            action = self.action_names or names.get(ACTION, [])
+            if not action:
+                raise ValueError(f"The action's component names are unknown (no dataset meta/info.json for {path}): "
+                                 "pass --action_names (and --state_names), or --features and --action_feature.")
+            features, action_feature = checkpoint_features(policy_cfg, self.semantics, state, action)
+            self.features = self.features or list(features)
+            self.action_feature = self.action_feature or action_feature
+        super().__post_init__()
 
 
-def start(config: PolicyServerConfig, max_workers: int = 4) -> tuple[ViperPolicyServer, grpc.Server]:
-    """Start a `ViperPolicyServer` on config.host:config.port; returns (servicer, gRPC server)."""
-    policy_server = ViperPolicyServer(config)
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=max_workers))
-    services_pb2_grpc.add_AsyncInferenceServicer_to_server(policy_server, server)
-    server.add_insecure_port(f"{config.host}:{config.port}")
-    server.start()
-    policy_server.logger.info(f"ViperPolicyServer started on {config.host}:{config.port}")
-    return policy_server, server
+def load_viper_deployment(cfg: ServerConfig, failure_monitor: str | None = None) -> tuple[ViperRunner, str]:
+    """Load a Viper checkpoint and its processors as `lerobot.remote_inference.load_deployment` does,
+    behind a `ViperRunner`; warm it up; return (runner, artifact identity)."""
+    from ..modeling_viper import ViperPolicy
+    from lerobot.policies import make_pre_post_processors
+
+    if any(mode != "chunk" for mode in cfg.execution.supported_modes):
+        raise ValueError(f"Viper serves plain chunks only: --execution.supported_modes={cfg.execution.supported_modes}"
+                         " must be ['chunk'].")
+    if cfg.language.enabled:
+        raise ValueError("Viper has no text head: --language.enabled must be false.")
+    path = resolve_artifact(cfg.model.repo_or_path, cfg.model.revision)
+    policy_cfg = PreTrainedConfig.from_pretrained(path)
+    if policy_cfg.type != "viper":
+        raise ValueError(f"{path} is a {policy_cfg.type!r} checkpoint: serve it with lerobot-policy-server.")
+    if cfg.execution.n_action_steps is not None:
+        policy_cfg = replace(policy_cfg, n_action_steps=cfg.execution.n_action_steps)
+    policy_cfg.pretrained_path = path
+    policy_cfg.device = cfg.model.device
+    policy = ViperPolicy.from_pretrained(path, config=policy_cfg)
+    policy.to(cfg.model.device).eval()
+    pre, post = make_pre_post_processors(policy_cfg=policy_cfg, pretrained_path=path,
+                                         preprocessor_overrides={"device_processor": {"device": cfg.model.device}})
+    if cfg.action_feature is None:
+        raise ValueError("An action_feature is required.")
+    runner = ViperRunner(policy, pre, post, action_interval=1 / cfg.execution.action_fps,
+                         features=tuple(cfg.features), action_feature=cfg.action_feature, robot_type=cfg.robot_type)
+    if failure_monitor:
+        from ..stability.failure_monitor import attach
+
+        attach(policy, pre, failure_monitor)
+        logger.info(f"Viper failure monitor on ({failure_monitor})")
+    identity = artifact_identity({"checkpoint": path}, {
+        "policy": policy_cfg.type, "n_action_steps": policy_cfg.n_action_steps, "semantics": cfg.semantics,
+        "robot_type": cfg.robot_type, "features": [repr(f) for f in cfg.features],
+        "action_feature": repr(cfg.action_feature), "action_fps": cfg.execution.action_fps,
+        "failure_monitor": failure_monitor})
+    warm_up(runner, cfg.execution.warmup_calls)
+    return runner, identity
 
 
-@draccus.wrap()
-def serve(cfg: ViperPolicyServerConfig) -> None:
-    """`viper-policy-server`: LeRobot's policy server command line, serving Viper too."""
-    logging.info(pformat(asdict(cfg)))
-    _, server = start(cfg)
-    server.wait_for_termination()
+def make_server(cfg: ViperServerConfig) -> tuple[PolicyServer, ViperSessionWorker]:
+    """LeRobot's `PolicyServer` on Zenoh, its session worker running a `ViperRunner`."""
+    from lerobot.transport import ZenohTransport
+
+    runner, identity = load_viper_deployment(cfg, cfg.failure_monitor)
+    worker = ViperSessionWorker(
+        runner, deployment=cfg.deployment, artifact_identity=identity, semantics=cfg.semantics,
+        action_deadline_s=cfg.execution.action_deadline_s, language_deadline_s=cfg.language.deadline_s,
+        idle_timeout_s=cfg.execution.idle_timeout_s, max_input_chars=cfg.language.max_input_chars,
+        max_output_chars=cfg.language.max_output_chars)
+    return PolicyServer(worker, ZenohTransport(cfg.zenoh)), worker
+
+
+@parser.wrap()
+def serve(cfg: ViperServerConfig) -> None:
+    """Serve the Viper deployment until the process is terminated."""
+    from lerobot.utils.utils import init_logging
+
+    init_logging(console_level=cfg.log_level)
+    server, worker = make_server(cfg)
+    caps = worker.runner.capabilities
+    logger.info(f"Viper deployment {cfg.deployment!r} warmed: instance={worker.instance_id} "
+                f"action_rate={1 / caps.action_interval:.1f} Hz mu={caps.execution_steps} N={caps.prediction_steps}; "
+                "waiting for transport readiness")
+    previous = {sig: signal.signal(sig, lambda signum, _: server.stop(reason=signal.Signals(signum).name))
+                for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        server.serve()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def main() -> None:

@@ -1,5 +1,6 @@
-"""Push a trained Viper checkpoint (weights, config, train config, model card, processors) to the
-Hugging Face hub: the upload `lerobot-train --policy.push_to_hub=true` makes at the end of training.
+"""Push a trained Viper checkpoint (weights, config, train config, processors, Viper's model card)
+to the Hugging Face hub: the upload `lerobot-train --policy.push_to_hub=true` makes at the end of
+training, through the same LeRobot function (`lerobot.common.train_utils.publish_trained_model`).
 
 Needs network access and a token (`huggingface-cli login`); tested offline with the upload
 captured (`tests/test_hub.py`).

@@ -677,16 +677,25 @@ class ViperPolicy(PreTrainedPolicy):
         self.model.update_target_encoder()
 
     # ---- checkpoints and the hub
-    def generate_model_card(self, *args, **kwargs):
-        """LeRobot's model card, with what Viper is, the plugin it needs and the paper's citation."""
-        return hub.with_viper_text(super().generate_model_card(*args, **kwargs))
+    def generate_model_card(self, train_config=None, dataset_meta=None):
+        """Viper's model card: LeRobot 0.7.1's (`lerobot.common.train_utils.generate_model_card`)
+        with what Viper is, the plugin it needs, the training command and the paper's citation."""
+        return hub.model_card(self.config, train_config, dataset_meta, hub.training_command())
 
-    def push_to_hub(self, repo_id: str, *, train_config=None, dataset_meta=None, private: bool | None = None,
-                    **kwargs) -> str:
-        """Upload to the hub as `lerobot-train --policy.push_to_hub=true` does (`hub.push_policy`):
-        config, weights, model card, and train_config.json when `train_config` is given. The
-        processors push separately (`preprocessor.push_to_hub(repo_id)`), as in lerobot-train."""
-        return hub.push_policy(self, repo_id, train_config, dataset_meta, private)
+    def push_to_hub(self, repo_id: str, *, train_config=None, dataset_meta=None, preprocessor=None,
+                    postprocessor=None, private: bool | None = None, **hub_kwargs):
+        """Upload to the hub.
+
+        Called by LeRobot's `publish_trained_model` (lerobot-train --policy.push_to_hub=true): the
+        policy commit (LeRobot's `HubMixin.push_to_hub`), with Viper's card queued to replace
+        LeRobot's generic one after its last commit (`hub.queue_card`). From Python, with
+        `train_config`: `publish_trained_model` as lerobot-train does (with the processors given),
+        then Viper's card; without: the policy commit and Viper's card. Returns the repo URL
+        (from LeRobot's publishing call, `HubMixin.push_to_hub`'s commit info)."""
+        if train_config is None and hub.queue_card(self, repo_id, hub_kwargs.get("branch")):
+            return super().push_to_hub(repo_id, private=private, **hub_kwargs)
+        return hub.push_policy(self, repo_id, train_config, dataset_meta, preprocessor, postprocessor, private,
+                               **hub_kwargs)
 
     @classmethod
     def _load_checkpoint(cls, model, checkpoint: SafetensorsCheckpoint, map_location: str, strict: bool):

@@ -38,7 +38,8 @@ def _probe_lerobot_train() -> None:
         seen["indices"].append(batch["index"].tolist())
         if "policy" not in seen:
             seen["policy"] = policy
-            seen["initial"] = {k: v.detach().clone() for k, v in getattr(policy, "module", policy).named_parameters()}
+            module = getattr(policy, "module", policy)
+            seen["initial"] = {k: v.detach().clone() for k, v in module.named_parameters()}
             seen["world_size"] = dist.get_world_size()
             seen["backend"] = str(dist.get_backend())
         return update_policy(train_metrics, policy, batch, *args, **kwargs)
@@ -116,7 +117,7 @@ def test_torchrun_two_cpu_ranks_train_on_different_samples_and_end_with_identica
     # then each rank's forward updates them with its own batch), so they end different on rank 1.
     assert all(s["batch_norm_classes"] == ["BatchNorm2d"] for s in seen)
     running = [k for k in state[0] if k.endswith(("running_mean", "running_var"))]
-    assert running and any(not torch.equal(state[0][k], state[1][k]) for k in running)
+    assert running and all(not torch.equal(state[0][k], state[1][k]) for k in running)
 
     # The checkpoint holds rank 0's model: its weights and its running statistics.
     saved = load_file(out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")

@@ -78,8 +78,8 @@ def pushed_by_lerobot_train(tmp_path_factory, tiny_dataset_root):
     tmp = tmp_path_factory.mktemp("push")
     out, captured = tmp / "train", tmp / "hub"
     args = ["--dataset.repo_id=local/tiny", f"--dataset.root={tiny_dataset_root}", "--policy.type=viper",
-            *small_cli_flags({"push_to_hub": "true", "repo_id": "someone/viper_tiny"}), "--steps=2",
-            "--batch_size=2", "--num_workers=0", "--save_freq=2", "--log_freq=1", f"--output_dir={out}",
+            *small_cli_flags({"push_to_hub": "true", "repo_id": "someone/viper_tiny"}), "--steps=1",
+            "--batch_size=2", "--num_workers=0", "--save_freq=1", "--log_freq=1", f"--output_dir={out}",
             "--trackio.enable=false"]
     run([sys.executable, "-c", hub_capture.SHIM.format(tests=TESTS), captured, "lerobot.scripts.lerobot_train",
          *args])

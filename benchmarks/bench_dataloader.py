@@ -1,43 +1,54 @@
-"""What one Viper camera sample costs the data loader, per decoding path, in one run.
+"""What one Viper sample costs the data loader, per read path, in one run: LeRobot's own (batched)
+reader and video decoder against the plugin's window and frame caches.
 
-Paths (`--paths`): "as_is" (LeRobot 0.6.1 without the plugin's compat module: every camera gets
-the dense proprio window, 100 decoded frames per sample, PyAV), "pyav" and "torchcodec" (the 10
-frames Viper uses, decoded by LeRobot with that backend; torchcodec needs system FFmpeg
-libraries and is reported as unavailable where it cannot load), "frame_cache_cold" (the plugin's
-frame cache from an empty folder: every episode decoded once on first use, included in the
-time) and "frame_cache" (the same files, warm). Window cache on throughout, its columns built
-before the clock starts; one DataLoader process (`--num-workers 0`), random samples with a fixed
-seed, uint8 frames.
+Windows (`--state-data`, a state-only recording; the windows of `--state-config`'s Viper, the
+demo's state preset by default): "lerobot" (LeRobot's reader as it is: a DataLoader batch is one
+`__getitems__`, one column-pruned Arrow read per key for the whole batch) and "window_cache" (the
+plugin's in-memory columns, built before the clock starts). Camera (`--data`, a video recording;
+the windows of `--camera-config`'s Viper, 10 camera frames per sample): "pyav" and "torchcodec"
+(LeRobot's own decoding with that backend; torchcodec needs system FFmpeg libraries and is
+reported as unavailable where it cannot load), "frame_cache_cold" (the plugin's frame cache from
+an empty folder: every episode decoded once on first use, included in the time) and
+"frame_cache" (the same files, warm). The caches are off on every other path (LeRobot as is);
+each cache path is skipped, with the reason, where the cache does not install on the installed
+LeRobot. Windows come from LeRobot's own resolver (`lerobot.datasets.factory.resolve_delta_timestamps`).
+One DataLoader process (`--num-workers 0`), `--batch-size` samples a batch (the state preset's 32),
+random samples with a fixed seed, uint8 frames; `--repeats` rounds, the order of the paths
+alternating, the median reported.
 
-    .venv/bin/python benchmarks/bench_dataloader.py [--data <recorded dataset>] [--samples 64] \\
-        [--paths as_is pyav torchcodec frame_cache_cold frame_cache] [--note "..."] [--out F]
+    .venv/bin/python benchmarks/bench_dataloader.py [--state-data <state recording>] [--data <camera recording>] \\
+        [--samples 640] [--camera-samples 192] [--repeats 3] [--paths ...] [--note "..."] [--out F]
 
-Without `--data`, a synthetic dataset (video, `--height` x `--width`, 2 episodes of 200 frames) is
-made in a temporary folder. Results: one JSON with the command, commit, machine and note.
+Without `--data` / `--state-data`, a synthetic dataset (2 episodes of 200 frames; video at
+`--height` x `--width`) is made in a temporary folder. Results: one JSON with the command,
+commit, machine, note, and the load average and busiest processes before and after (`shared_with`).
 """
 
 import argparse
 import json
 import os
 import shutil
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_policy_viper import compat_lerobot, frame_cache, window_cache
+from lerobot_policy_viper import frame_cache, window_cache
 from lerobot_policy_viper.bench.machine import machine
 from lerobot_policy_viper.bench.runner import commit
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
-PATHS = ("as_is", "pyav", "torchcodec", "frame_cache_cold", "frame_cache")
+WINDOW_PATHS = ("lerobot", "window_cache")
+CAMERA_PATHS = ("pyav", "torchcodec", "frame_cache_cold", "frame_cache")
+PATHS = WINDOW_PATHS + CAMERA_PATHS
 
 
 def torchcodec_loads() -> bool:
@@ -48,75 +59,205 @@ def torchcodec_loads() -> bool:
     return True
 
 
-def samples_per_second(root, delta, n_samples: int, num_workers: int, backend: str) -> tuple[float, float]:
+def shared_with() -> dict:
+    """The load average and the busiest processes (not this one) right now: what else ran."""
+    ps = subprocess.run(["ps", "-eo", "pid,pcpu,etime,args", "--sort=-pcpu"], capture_output=True, text=True).stdout
+    mine = str(os.getpid())
+    busy = [line.strip()[:160] for line in ps.splitlines()[1:] if line.split()[0] != mine][:6]
+    return {"loadavg": [round(x, 2) for x in os.getloadavg()], "busiest": busy}
+
+
+def viper_config(path: Path) -> ViperConfig:
+    """The Viper of a lerobot-train config file (its `policy` section)."""
+    policy = dict(json.loads(path.read_text())["policy"])
+    policy.pop("type", None)
+    return ViperConfig(**policy)
+
+
+def ms_per_sample(root, delta, n_samples: int, batch_size: int, num_workers: int, backend: str,
+                  warm=None) -> tuple[float, float]:
+    """(ms per sample, camera frames per sample) of `n_samples` random samples, batched."""
     ds = LeRobotDataset(repo_id="local/bench", root=root, delta_timestamps=delta, return_uint8=True,
                         video_backend=backend)
-    for key in ds.meta.features:  # the window cache's columns, built once per dataset, are not what is timed
-        window_cache.columns_of(ds.reader).column(key)
+    if warm is not None:
+        warm(ds)
     sampler = torch.utils.data.RandomSampler(ds, num_samples=n_samples, generator=torch.Generator().manual_seed(0))
-    loader = torch.utils.data.DataLoader(ds, batch_size=1, sampler=sampler, num_workers=num_workers)
-    start = time.perf_counter()
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=num_workers)
     frames = 0
+    start = time.perf_counter()
     for batch in loader:
-        frames += batch[TOP_CAMERA].shape[1]
-    return n_samples / (time.perf_counter() - start), frames / n_samples
+        if TOP_CAMERA in batch:
+            frames += batch[TOP_CAMERA].shape[0] * batch[TOP_CAMERA].shape[1]
+    return 1000 * (time.perf_counter() - start) / n_samples, frames / n_samples
 
 
-def measure(path: str, root: Path, cfg: ViperConfig, meta, args) -> dict:
+def step_ms(root, delta, config: Path, batch_size: int, n_steps: int) -> float:
+    """Median ms of one training step of `config`'s Viper on a batch of `batch_size` (LeRobot's
+    preprocessor, forward, backward, gradient clipping, optimizer step; no data reading)."""
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    ds = LeRobotDataset(repo_id="local/bench", root=root, delta_timestamps=delta)
+    cfg = viper_config(config)
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    optimizer = cfg.get_optimizer_preset().build(policy.parameters())
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True,
+                                         generator=torch.Generator().manual_seed(0))
+    raw = next(iter(loader))
+    policy.train()
+    times = []
+    for _ in range(n_steps + 1):  # the first is warm-up
+        start = time.perf_counter()
+        loss, _ = policy.forward(pre(dict(raw)))
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)
+        optimizer.step()
+        optimizer.zero_grad()
+        times.append(1000 * (time.perf_counter() - start))
+    return statistics.median(times[1:])
+
+
+def build_columns(ds) -> None:
+    """The window cache's columns, built once per dataset: not what is timed."""
+    for key in ds.meta.features:
+        window_cache.columns_of(ds.reader).column(key)
+
+
+def build_frames(ds) -> None:
+    """Every episode's frame file (the warm path times reads of existing files only)."""
+    for ep in range(ds.meta.total_episodes):
+        for key in ds.meta.video_keys:
+            frame_cache.frames_of(ds.reader).frames(key, ep)
+
+
+def measure(path: str, root: Path, delta: dict, args, n_samples: int) -> dict:
+    """One timed pass of `path`, the caches installed only where the path names one."""
     if path == "torchcodec" and not torchcodec_loads():
         return {"unavailable": "torchcodec cannot load here (no system FFmpeg libraries it was built for)"}
-    resolver = compat_lerobot.lerobot_resolver() if path == "as_is" else compat_lerobot.resolve_delta_timestamps
-    use_cache = path.startswith("frame_cache")
-    if path == "frame_cache_cold":
-        shutil.rmtree(frame_cache.cache_dir_for(root), ignore_errors=True)
-    (frame_cache.install if use_cache else frame_cache.uninstall)()
+    window_cache.uninstall()
+    frame_cache.uninstall()
+    warm, backend = None, "torchcodec" if path == "torchcodec" else "pyav"
     try:
-        rate, frames = samples_per_second(root, resolver(cfg, meta), args.samples, args.num_workers,
-                                          "torchcodec" if path == "torchcodec" else "pyav")
+        if path == "window_cache":
+            if not window_cache.install():
+                return {"unavailable": f"window cache does not install: {window_cache.unsupported_reason()}"}
+            warm = build_columns
+        elif path.startswith("frame_cache"):
+            if not frame_cache.install():
+                return {"unavailable": f"frame cache does not install: {frame_cache.unsupported_reason()}"}
+            backend = args.frame_cache_backend
+            if path == "frame_cache_cold":
+                shutil.rmtree(frame_cache.cache_dir_for(root), ignore_errors=True)
+            else:
+                warm = build_frames
+        ms, frames = ms_per_sample(root, delta, n_samples, args.batch_size, args.num_workers, backend, warm)
     finally:
-        frame_cache.install()
-    return {"samples_per_s": round(rate, 2), "ms_per_sample": round(1000 / rate, 2), "camera_frames_per_sample": frames}
+        window_cache.uninstall()
+        frame_cache.uninstall()
+    return {"ms_per_sample": round(ms, 3), "camera_frames_per_sample": frames}
+
+
+def dataset(data: Path | None, tmp: Path, name: str, image_size) -> tuple[Path, object]:
+    """A copy of `data` (so that the cold frame cache starts from nothing and the dataset stays
+    untouched), or a synthetic dataset; (root, meta)."""
+    root = tmp / name
+    if data is None:
+        return root, make_synthetic_dataset(root, repo_id="local/bench", n_episodes=2, length=200,
+                                            image_size=image_size, use_videos=image_size is not None).meta
+    shutil.copytree(data, root)
+    return root, LeRobotDataset(repo_id="local/bench", root=root).meta
+
+
+def median_rows(rounds: list[dict]) -> dict:
+    """Per path: the median ms per sample over the rounds, and every round's value."""
+    rows = {}
+    for path in rounds[0]:
+        values = [r[path] for r in rounds]
+        if "unavailable" in values[0]:
+            rows[path] = values[0]
+            continue
+        ms = [v["ms_per_sample"] for v in values]
+        rows[path] = {"ms_per_sample": round(statistics.median(ms), 3), "rounds_ms": ms,
+                      "camera_frames_per_sample": values[0]["camera_frames_per_sample"]}
+    return rows
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=None, help="a recorded camera dataset (default: a synthetic one)")
-    ap.add_argument("--samples", type=int, default=200)
-    ap.add_argument("--height", type=int, default=480)
-    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--state-data", type=Path, default=None, help="a state-only recording (default: a synthetic one)")
+    ap.add_argument("--state-config", type=Path, default=ROOT / "configs" / "viper_cpu_state.json")
+    ap.add_argument("--camera-config", type=Path, default=ROOT / "configs" / "viper_cpu_pixels.json")
+    ap.add_argument("--samples", type=int, default=640, help="samples per window path and round")
+    ap.add_argument("--camera-samples", type=int, default=192, help="samples per camera path and round")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--step-steps", type=int, default=5,
+                    help="timed training steps of --state-config's model per round (0: none), for the data share")
+    ap.add_argument("--repeats", type=int, default=3, help="rounds (the order of the paths alternates)")
+    ap.add_argument("--height", type=int, default=96)
+    ap.add_argument("--width", type=int, default=128)
     ap.add_argument("--num-workers", type=int, default=0)
+    ap.add_argument("--frame-cache-backend", default="torchcodec" if torchcodec_loads() else "pyav",
+                    help="the decoder that fills the frame cache (default: LeRobot's default where it loads)")
     ap.add_argument("--paths", nargs="+", default=list(PATHS), choices=PATHS)
-    ap.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
+    ap.add_argument("--note", default="", help="what else shared the machine (recorded beside `shared_with`)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "dataloader" / "decoding.json")
     args = ap.parse_args()
-    if args.data is not None and not (args.data / "meta" / "info.json").is_file():
-        sys.exit(f"--data {args.data}: not a LeRobotDataset root (no meta/info.json)")
+    for data in (args.data, args.state_data):
+        if data is not None and not (data / "meta" / "info.json").is_file():
+            sys.exit(f"--data {data}: not a LeRobotDataset root (no meta/info.json)")
 
+    before = shared_with()
+    result = {"command": "benchmarks/bench_dataloader.py " + " ".join(sys.argv[1:]).replace(str(ROOT) + "/", ""),
+              "machine": machine(), "commit": commit(), "note": args.note, "batch_size": args.batch_size,
+              "num_workers": args.num_workers, "repeats": args.repeats}
     with tempfile.TemporaryDirectory() as tmp:
         os.environ[frame_cache.ENV_DIR] = str(Path(tmp) / "frames")  # the run's frame files go with it
-        if args.data is None:
-            root = Path(tmp) / "ds"
-            meta = make_synthetic_dataset(root, repo_id="local/bench", n_episodes=2, length=200,
-                                          image_size=(args.height, args.width), use_videos=True).meta
-        else:
-            # A copy, so that the cold frame cache starts from nothing and the dataset stays untouched.
-            root = Path(tmp) / "ds"
-            shutil.copytree(args.data, root)
-            meta = LeRobotDataset(repo_id="local/bench", root=root).meta
-        if TOP_CAMERA not in meta.video_keys:
-            sys.exit(f"{args.data}: no video camera {TOP_CAMERA} (keys: {meta.video_keys})")
-        h, w, _ = meta.features[TOP_CAMERA]["shape"]
-        cfg = ViperConfig(
-            input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (14,)),
-                            TOP_CAMERA: PolicyFeature(FeatureType.VISUAL, (3, h, w))},
-            output_features={ACTION: PolicyFeature(FeatureType.ACTION, (14,))}, device="cpu")
-        result = {"command": "benchmarks/bench_dataloader.py " + " ".join(sys.argv[1:]), "machine": machine(),
-                  "commit": commit(), "note": args.note, "image": [h, w], "episodes": meta.total_episodes,
-                  "frames": meta.total_frames, "samples": args.samples, "num_workers": args.num_workers, "paths": {}}
-        for path in args.paths:
-            result["paths"][path] = measure(path, root, cfg, meta, args)
-            print(path, result["paths"][path], flush=True)
-    print(json.dumps(result["paths"]))
+        groups = []
+        window_paths = [p for p in args.paths if p in WINDOW_PATHS]
+        camera_paths = [p for p in args.paths if p in CAMERA_PATHS]
+        if window_paths:
+            root, meta = dataset(args.state_data, Path(tmp), "state", None)
+            delta = resolve_delta_timestamps(viper_config(args.state_config), meta)
+            result["windows"] = {"config": str(args.state_config.resolve().relative_to(ROOT)),
+                                 "episodes": meta.total_episodes, "frames": meta.total_frames,
+                                 "samples": args.samples, "window_lengths": {k: len(v) for k, v in delta.items()}}
+            groups.append(("windows", window_paths, root, delta, args.samples))
+        if camera_paths:
+            root, meta = dataset(args.data, Path(tmp), "camera", (args.height, args.width))
+            if TOP_CAMERA not in meta.video_keys:
+                sys.exit(f"{args.data}: no video camera {TOP_CAMERA} (keys: {meta.video_keys})")
+            delta = resolve_delta_timestamps(viper_config(args.camera_config), meta)
+            result["camera"] = {"config": str(args.camera_config.resolve().relative_to(ROOT)),
+                                "image": list(meta.features[TOP_CAMERA]["shape"][:2]), "episodes": meta.total_episodes,
+                                "frames": meta.total_frames, "samples": args.camera_samples,
+                                "frame_cache_backend": args.frame_cache_backend,
+                                "window_lengths": {k: len(v) for k, v in delta.items()}}
+            groups.append(("camera", camera_paths, root, delta, args.camera_samples))
+        for name, paths, root, delta, n in groups:
+            rounds = []
+            steps = []
+            for i in range(args.repeats):
+                rounds.append({})
+                for path in (paths if i % 2 == 0 else paths[::-1]):
+                    rounds[-1][path] = measure(path, root, delta, args, n)
+                    print(name, i, path, rounds[-1][path], flush=True)
+                if name == "windows" and args.step_steps:
+                    steps.append(step_ms(root, delta, args.state_config, args.batch_size, args.step_steps))
+                    print(name, i, "step_ms", round(steps[-1], 1), flush=True)
+            result[name]["paths"] = median_rows(rounds)
+            if steps:  # what a batch's reading adds to a training step at num_workers 0, per path
+                step = statistics.median(steps)
+                result[name]["step"] = {"ms": round(step, 1), "rounds_ms": [round(x, 1) for x in steps]}
+                for row in result[name]["paths"].values():
+                    if "ms_per_sample" in row:
+                        batch = args.batch_size * row["ms_per_sample"]
+                        row["ms_per_batch"] = round(batch, 2)
+                        row["share_of_step_pct"] = round(100 * batch / (step + batch), 2)
+    window_cache.install()
+    frame_cache.install()
+    result["shared_with"] = {"before": before, "after": shared_with()}
+    print(json.dumps({k: result[k]["paths"] for k in ("windows", "camera") if k in result}))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
 

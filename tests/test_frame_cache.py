@@ -1,5 +1,6 @@
-"""The frame cache returns exactly what LeRobot 0.6.1's video decoder returns, decodes each
-episode once, and rebuilds what a changed dataset invalidates."""
+"""The frame cache returns exactly what LeRobot's own video decoder returns, decodes each episode
+once, rebuilds what a changed dataset invalidates, and installs only over the per-item decoding
+it implements."""
 
 import os
 import pickle
@@ -7,16 +8,42 @@ import pickle
 import pytest
 import torch
 from lerobot.datasets.dataset_reader import DatasetReader
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from test_window_cache import assert_same, viper_windows
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_policy_viper import frame_cache
+from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
 
 
+def viper_windows(ds_meta, image_size=(32, 48)):
+    """A small Viper's per-modality windows, from LeRobot's own resolver."""
+    inputs = {OBS_STATE: PolicyFeature(FeatureType.STATE, (14,)), OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (7,)),
+              TOP_CAMERA: PolicyFeature(FeatureType.VISUAL, (3, *image_size))}
+    cfg = ViperConfig(input_features=inputs, output_features={ACTION: PolicyFeature(FeatureType.ACTION, (14,))},
+                      device="cpu", horizon=10, proprio_history=10, image_history_frames=3, image_history_stride=4,
+                      image_target_steps=(5, 10), n_action_steps=1)
+    return resolve_delta_timestamps(cfg, ds_meta)
+
+
+def assert_same(cached, lerobots):
+    assert len(cached) == len(lerobots)
+    for i, (a, b) in enumerate(zip(cached, lerobots, strict=True)):
+        assert a.keys() == b.keys(), i
+        for key in a:
+            if isinstance(a[key], torch.Tensor):
+                assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), (i, key)
+            else:
+                assert a[key] == b[key], (i, key)
+
+
 def _items(root, delta, episodes=None):
+    """Every item one at a time, then a shuffled batch as a DataLoader asks for it (`__getitems__`)."""
     ds = LeRobotDataset(repo_id="local/synthetic", root=root, delta_timestamps=delta, episodes=episodes)
-    return ds, [ds[i] for i in range(len(ds))]
+    order = torch.randperm(len(ds), generator=torch.Generator().manual_seed(0)).tolist()
+    return ds, [ds[i] for i in range(len(ds))] + ds.__getitems__(order[:20])
 
 
 @pytest.fixture(autouse=True)
@@ -141,8 +168,25 @@ def test_cache_folder_override_and_switch(video_dataset, monkeypatch, tmp_path):
     frame_cache.uninstall()
     try:
         monkeypatch.setenv(frame_cache.ENV_SWITCH, "0")
-        assert not frame_cache.install("0.6.1")
+        assert not frame_cache.install()
         monkeypatch.delenv(frame_cache.ENV_SWITCH)
-        assert not frame_cache.install("0.7.0") and frame_cache.needs_patch("0.6.1")
     finally:
+        assert frame_cache.install()
+
+
+def test_behaviour_gate(monkeypatch, caplog):
+    """Installed only over a `_query_videos` that decodes one item's cameras the way the cache
+    implements; any other is left alone, with the reason logged."""
+    assert frame_cache.unsupported_reason() is None  # the installed LeRobot's
+
+    def batched(self, query_timestamps_per_item, ep_idxs): ...
+
+    frame_cache.uninstall()
+    try:
+        monkeypatch.setattr(DatasetReader, "_query_videos", batched)
+        with caplog.at_level("WARNING"):
+            assert not frame_cache.install()
+        assert "frame cache not installed" in caplog.text and DatasetReader._query_videos is batched
+    finally:
+        monkeypatch.undo()
         assert frame_cache.install()

@@ -4,7 +4,7 @@ memory-mapped file.
 LeRobot 0.6.1 decodes the frames of every sample's window from the episode's video each time the
 sample is drawn (`DatasetReader._query_videos`): a Viper camera sample asks for 10 frames, and
 each request seeks to a keyframe and decodes forward, so an epoch decodes every frame many times
-over. `install()` replaces that method, for the release series in `PATCHED_VERSIONS` only, by
+over. `install()` replaces that method, where it has the signature the cache implements, by
 lookups into one uint8 file per (camera, episode), written on the episode's first use by
 LeRobot's own decoder (`decode_video_frames`, the reader's backend, all of the episode's frames
 at once) and memory-mapped from then on. The page cache keeps small files in memory and shares
@@ -34,9 +34,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .compat_lerobot import in_series
-
-PATCHED_VERSIONS = ("0.6",)  # release series whose DatasetReader decodes every window from video
 ENV_SWITCH = "LEROBOT_POLICY_VIPER_FRAME_CACHE"
 ENV_DIR = "LEROBOT_POLICY_VIPER_FRAME_CACHE_DIR"
 FOLDER = "lerobot_policy_viper/frames"  # under the user's cache folder
@@ -153,16 +150,37 @@ def query_videos(original, reader, query_timestamps: dict[str, list[float]], ep_
     return result
 
 
-def needs_patch(version: str) -> bool:
-    return in_series(version, PATCHED_VERSIONS)
+# The method the cache replaces, with the parameters it implements (one item's windows, all cameras).
+REPLACED = ("_query_videos", ("self", "query_timestamps", "ep_idx"))
 
 
-def install(version: str | None = None) -> bool:
-    """Serve LeRobot's video frames from the frame files if its version needs it and
-    `LEROBOT_POLICY_VIPER_FRAME_CACHE` is not "0"; True if active."""
-    import lerobot
+def unsupported_reason(reader_cls=None) -> str | None:
+    """Why the installed LeRobot's `DatasetReader` is not the one this cache implements (None if
+    it is): `_query_videos` must take one item's `{camera: timestamps}` and its episode."""
+    import inspect
 
-    if os.environ.get(ENV_SWITCH, "1") == "0" or not needs_patch(version or lerobot.__version__):
+    if reader_cls is None:
+        from lerobot.datasets.dataset_reader import DatasetReader as reader_cls
+    name, params = REPLACED
+    method = getattr(reader_cls, name, None)
+    method = getattr(method, "original", method)  # ours, installed before: check what it wraps
+    if method is None:
+        return f"DatasetReader.{name} does not exist"
+    found = tuple(inspect.signature(method).parameters)
+    if found != params:
+        return f"DatasetReader.{name}{found} is not {name}{params}, the per-item decoding the cache implements"
+    return None
+
+
+def install() -> bool:
+    """Serve LeRobot's video frames from the frame files if its `DatasetReader` decodes them the
+    way the cache implements (`unsupported_reason`; otherwise it logs why and leaves LeRobot's
+    decoding alone) and `LEROBOT_POLICY_VIPER_FRAME_CACHE` is not "0"; True if active."""
+    if os.environ.get(ENV_SWITCH, "1") == "0":
+        return False
+    reason = unsupported_reason()
+    if reason is not None:
+        logging.getLogger(__name__).warning("lerobot_policy_viper: frame cache not installed: %s", reason)
         return False
     from lerobot.datasets.dataset_reader import DatasetReader
 
@@ -171,7 +189,7 @@ def install(version: str | None = None) -> bool:
     current = DatasetReader._query_videos
     if not getattr(current, _MARK, False):
         DatasetReader._query_videos = _patched(query_videos, current, _MARK)
-    logging.debug("lerobot_policy_viper: frame cache installed for LeRobot %s", lerobot.__version__)
+    logging.debug("lerobot_policy_viper: frame cache installed")
     return True
 
 

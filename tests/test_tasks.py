@@ -6,7 +6,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-from lerobot.envs.factory import make_env_config
+from lerobot.configs.default import EvalConfig
+from lerobot.envs.factory import make_env, make_env_config
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from lerobot_policy_viper.demos.rollout import record_episode
 from lerobot_policy_viper.demos.scripted import SCRIPT_VERSIONS, SCRIPTS
@@ -203,14 +205,21 @@ def test_env_pickles_with_its_state_and_runs_in_async_vector_env():
 
 @pytest.mark.slow
 def test_lerobot_async_vector_env():
-    cfg = make_env_config("viper_aloha", task="TransferCube-v0", obs_type="state")
-    vec = next(iter(next(iter(cfg.create_envs(n_envs=2, use_async_envs=True).values())).values()))
+    """LeRobot 0.7.1's default: every env in a fresh forkserver worker, which imports only the gym
+    id's namespace for an unregistered id; ours are registered there by the forkserver's preload."""
+    cfg = make_env_config("viper_aloha", task="TransferCube-v0", obs_type="state", video_height=24, video_width=32)
+    assert EvalConfig().use_async_envs  # what lerobot-eval runs by default
+    vec = make_env(cfg, n_envs=2, use_async_envs=True)["TransferCube-v0"][0]
     try:
-        assert isinstance(vec, gym.vector.AsyncVectorEnv)
-        obs, _ = vec.reset(seed=[0, 1])
-        assert not np.array_equal(obs["environment_state"][0], obs["environment_state"][1])
-        obs, *_ = vec.step(obs["agent_pos"])
-        assert obs["agent_pos"].shape == (2, 14)
+        assert vec.use_async_envs
+        obs, info = vec.reset(seed=[0, 1])
+        assert not np.array_equal(obs[OBS_ENV_STATE][0], obs[OBS_ENV_STATE][1])
+        assert list(info["is_success"]) == [False, False]
+        obs, reward, terminated, truncated, info = vec.step(obs[OBS_STATE])
+        assert obs[OBS_STATE].shape == (2, 14) and reward.shape == (2,) and info["is_success"].shape == (2,)
+        frames = vec.call("render")  # lerobot-eval's video frames, state-only env included
+        assert [f.shape for f in frames] == [(24, 32, 3)] * 2 and frames[0].any()
+        assert "cube" in vec.call("task_description")[0] and vec.call("_max_episode_steps") == (400, 400)
     finally:
         vec.close()
 
@@ -248,17 +257,84 @@ def test_an_unstable_simulation_ends_the_episode_as_a_failure():
 def test_lerobot_env_type_builds_vector_envs():
     cfg = make_env_config("viper_aloha", task="CubeStorage-v0", observation_height=48, observation_width=64)
     assert cfg.features["pixels/top"].shape == (48, 64, 3)
-    envs = cfg.create_envs(n_envs=1)
+    envs = make_env(cfg, n_envs=1)  # LeRobot 0.7.1: built from cfg.sim_settings()
     vec = next(iter(next(iter(envs.values())).values()))
     try:
         obs, _ = vec.reset(seed=[0])
-        assert obs["pixels"]["top"].shape == (1, 48, 64, 3)
+        assert obs[f"{OBS_IMAGES}.top"].shape == (1, 48, 64, 3)
         assert vec.call("_max_episode_steps")[0] == 400
+        assert vec.call("render")[0].shape == (240, 320, 3)  # the video frame, at the video size
     finally:
         vec.close()
     assert vec.call("task")[0] == "CubeStorage-v0" and "container" in vec.call("task_description")[0]
     state_cfg = make_env_config("viper_aloha", task="Insertion-v0", obs_type="state")
     assert state_cfg.features["environment_state"].shape == (14,)
+
+
+@pytest.mark.parametrize("task", ALL)
+def test_sim_settings_declare_what_every_task_builds(task):
+    """The declared features describe the env without building it; LeRobot checks them against the
+    built env at its first reset. Absolute joint targets, gym-aloha's joint names, success from info."""
+    from gym_aloha.constants import JOINTS
+
+    cfg = make_env_config("viper_aloha", task=task, obs_type="all", observation_height=32, observation_width=48,
+                          video_height=24, video_width=32, episode_length=30)
+    settings = cfg.sim_settings()
+    assert settings["control_mode"] == "position" and settings["kwargs"]["gym_id"] == f"viper_aloha/{task}"
+    assert list(settings["action_names"]) == list(JOINTS) == list(settings["state_names"])
+    vec = make_env(cfg, n_envs=1)[task][0]
+    try:
+        assert not vec._envs  # described from the declared features, nothing built yet
+        obs, info = vec.reset(seed=[0])
+        assert list(obs) == [f"{OBS_IMAGES}.video", f"{OBS_IMAGES}.top", OBS_STATE, OBS_ENV_STATE]
+        assert obs[OBS_ENV_STATE].shape == (1, get_task(task).env_state_dim)
+        assert vec.call("_max_episode_steps") == (30,)
+        obs, reward, terminated, truncated, info = vec.step(obs[OBS_STATE])
+        assert info["is_success"].dtype == bool and not info["is_success"][0] and reward[0] == 0
+    finally:
+        vec.close()
+    no_video = make_env_config("viper_aloha", task=task, obs_type="state", video=False)
+    assert f"{OBS_IMAGES}.video" not in no_video.sim_settings()["features"]
+
+
+def test_env_as_a_lerobot_sim_robot():
+    """`--robot.type=sim --robot.env.type=viper_aloha`: LeRobot 0.7.1's SimRobot on our sim settings."""
+    from gym_aloha.constants import JOINTS
+    from lerobot.robots import make_robot_from_config
+    from lerobot.robots.sim_robot import SimRobotConfig
+
+    env = make_env_config("viper_aloha", task="StackCube-v0", observation_height=32, observation_width=48)
+    robot = make_robot_from_config(SimRobotConfig(env=env))
+    try:
+        assert robot.robot_type == "aloha" and set(robot.cameras) == {"top", "video"}
+        assert robot.observation_features == {**dict.fromkeys(JOINTS, float), "video": (240, 320, 3),
+                                              "top": (32, 48, 3)}
+        robot.connect()
+        obs = robot.get_observation()
+        assert obs["top"].shape == (32, 48, 3) and set(JOINTS) <= set(obs)
+        sent = robot.send_action({j: obs[j] for j in JOINTS})
+        assert set(sent) == set(JOINTS) and not robot.episode_ended and not robot.latest.is_success[0]
+    finally:
+        robot.disconnect()
+
+
+@pytest.mark.parametrize("obs_type", ["state", "pixels_agent_pos"])
+def test_video_frame_in_the_observation(obs_type):
+    """`video_in_observation`: the first camera at the visualization size, first in `pixels` (where
+    LeRobot 0.7.1's lerobot-eval takes its video frames), for a state-only env too."""
+    env = small_env("TransferCube-v0", obs_type=obs_type, visualization_height=24, visualization_width=32,
+                    video_in_observation=True)
+    check_env(env, skip_render_check=False)
+    obs, _ = env.reset(seed=0)
+    assert list(obs["pixels"])[0] == "video" and obs["pixels"]["video"].shape == (24, 32, 3)
+    assert set(obs["pixels"]) == ({"video"} if obs_type == "state" else {"video", "top"})
+    np.testing.assert_array_equal(obs["pixels"]["video"], env.render())
+    assert env.observation_space.contains(obs) and "video" not in small_env("TransferCube-v0").observation()["pixels"]
+    same = small_env("TransferCube-v0", visualization_height=48, visualization_width=64, video_in_observation=True)
+    obs, _ = same.reset(seed=0)
+    assert obs["pixels"]["video"] is obs["pixels"]["top"]  # the same size: the camera image, no second render
+    with pytest.raises(ValueError, match="names the video frame"):
+        small_env("TransferCube-v0", cameras=("video",))
 
 
 # ------------------------------------------------------------------------------ one set of constants

@@ -11,5 +11,7 @@ DEFAULT_RENDER_PROFILE = "fast"  # what viper-record, the env and the LeRobot en
 DEFAULT_IMAGE_SIZE = (480, 640)  # gym-aloha's camera size
 DEFAULT_VIDEO_SIZE = (240, 320)  # lerobot-eval's video frames (`render()`), see the LeRobot env type
 TOP_CAMERA = "top"
+# The eval-video frame in the observation (`pixels["video"]`, LeRobot: `observation.images.video`), see AlohaTaskEnv.
+VIDEO_KEY = "video"
 TASK_NAMES = ("TransferCube-v0", "Insertion-v0", "StackCube-v0", "CubeStorage-v0")  # tasks.TASKS, in its order
 OBS_TYPES = ("pixels_agent_pos", "state", "all")  # what the env observes (camera + joints, joints + poses, both)

@@ -13,11 +13,11 @@ from .constants import (
     OBS_TYPES,
     RENDER_PROFILES,
     TOP_CAMERA,
+    VIDEO_KEY,
 )
 from .scenes import build_model
 from .simulator import AlohaSimulator
 from .tasks import MAX_REWARD, Task, get_task
-
 
 
 class AlohaTaskEnv(gym.Env):
@@ -68,6 +68,16 @@ class AlohaTaskEnv(gym.Env):
     multisampling; `"faithful"` keeps gym-aloha's 4096 shadow map and 4x multisampling.
     `render()` returns the first camera at the visualization size (for videos).
 
+    ## Video frames in the observation
+
+    `video_in_observation=True` adds `pixels["video"]`: the first camera at the visualization size,
+    first in `pixels` (for every obs_type, "state" included, which then renders this one frame per
+    step). LeRobot 0.7.1's `lerobot-eval` takes its video frames from the first RGB observation
+    (`LocalVectorEnv.render()`), never from `render()`, so this is how its videos keep the
+    visualization size, and how a state-only env gets videos at all. The LeRobot env type turns it on
+    (`--env.video=true`, the default). When the visualization size equals the camera size the frame
+    is the camera image itself (no second render).
+
     ## Version history
 
     - v0: initial release (gym-aloha's Transfer Cube and Insertion scenes unchanged; Stack Cube
@@ -87,6 +97,7 @@ class AlohaTaskEnv(gym.Env):
         render_mode: str = "rgb_array",
         visualization_height: int = DEFAULT_IMAGE_SIZE[0],
         visualization_width: int = DEFAULT_IMAGE_SIZE[1],
+        video_in_observation: bool = False,
     ):
         super().__init__()
         if obs_type not in OBS_TYPES:
@@ -95,19 +106,25 @@ class AlohaTaskEnv(gym.Env):
             raise ValueError(f"Unknown render_profile {render_profile!r}; valid: {RENDER_PROFILES}.")
         if render_mode != "rgb_array":
             raise ValueError(f"Only render_mode='rgb_array' is supported, got {render_mode!r}.")
-        for name, value in (("observation_height", observation_height), ("observation_width", observation_width)):
+        if VIDEO_KEY in cameras:
+            raise ValueError(f"{VIDEO_KEY!r} names the video frame of the observation, not a camera.")
+        for name, value in (("observation_height", observation_height), ("observation_width", observation_width),
+                            ("visualization_height", visualization_height),
+                            ("visualization_width", visualization_width)):
             if not isinstance(value, int) or value < 8:
                 raise ValueError(f"`{name}` must be an integer >= 8, got {value!r}.")
         self._kwargs = dict(task=task, obs_type=obs_type, observation_height=observation_height,
                             observation_width=observation_width, cameras=tuple(cameras),
                             render_profile=render_profile, render_mode=render_mode,
-                            visualization_height=visualization_height, visualization_width=visualization_width)
+                            visualization_height=visualization_height, visualization_width=visualization_width,
+                            video_in_observation=video_in_observation)
         self.task_spec: Task = get_task(task)
         # LeRobot's eval reads these two from every sub-environment.
         self.task, self.task_description = self.task_spec.name, self.task_spec.description
         self.obs_type, self.cameras, self.render_mode = obs_type, tuple(cameras), render_mode
         self.image_size = (observation_height, observation_width)
         self.visualization_size = (visualization_height, visualization_width)
+        self.video_in_observation = bool(video_in_observation)
         self.render_profile = render_profile
         self.sim = AlohaSimulator(build_model(self.task_spec.scene, end_effector=False), render_profile)
         unknown = [c for c in self.cameras if c not in {self.sim.model.camera(i).name for i in range(self.sim.model.ncam)}]
@@ -115,9 +132,13 @@ class AlohaTaskEnv(gym.Env):
             raise ValueError(f"Unknown cameras {unknown}.")
 
         obs = {"agent_pos": spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float64)}
+        pixels = {}
+        if self.video_in_observation:
+            pixels[VIDEO_KEY] = spaces.Box(0, 255, (*self.visualization_size, 3), np.uint8)
         if obs_type in ("pixels_agent_pos", "all"):
-            obs["pixels"] = spaces.Dict(
-                {c: spaces.Box(0, 255, (*self.image_size, 3), np.uint8) for c in self.cameras})
+            pixels.update({c: spaces.Box(0, 255, (*self.image_size, 3), np.uint8) for c in self.cameras})
+        if pixels:
+            obs["pixels"] = spaces.Dict(pixels)
         if obs_type in ("state", "all"):
             obs["environment_state"] = spaces.Box(-np.inf, np.inf, (self.task_spec.env_state_dim,), np.float64)
         self.observation_space = spaces.Dict(obs)
@@ -168,7 +189,15 @@ class AlohaTaskEnv(gym.Env):
         """The current observation (e.g. after changing the simulation state directly)."""
         obs = {"agent_pos": self.sim.agent_pos}
         if "pixels" in self.observation_space.spaces:
-            obs["pixels"] = {c: self.sim.render(c, *self.image_size) for c in self.cameras}
+            pixels = {}
+            cameras = self.cameras if self.obs_type in ("pixels_agent_pos", "all") else ()
+            if self.video_in_observation:  # first: LeRobot's videos take the first RGB observation
+                pixels[VIDEO_KEY] = None
+            pixels.update({c: self.sim.render(c, *self.image_size) for c in cameras})
+            if self.video_in_observation:
+                same = cameras and cameras[0] == self.cameras[0] and self.visualization_size == self.image_size
+                pixels[VIDEO_KEY] = pixels[cameras[0]] if same else self.render()
+            obs["pixels"] = pixels
         if "environment_state" in self.observation_space.spaces:
             obs["environment_state"] = self.sim.object_qpos
         return obs

@@ -1,9 +1,19 @@
-"""The LeRobot env type `viper_aloha`: `--env.type=viper_aloha --env.task=StackCube-v0`."""
+"""The LeRobot env type `viper_aloha`: `--env.type=viper_aloha --env.task=StackCube-v0`.
+
+LeRobot 0.7.1 builds every env from `EnvConfig.sim_settings()` (`lerobot.sim`, the "gym"
+integration: `gym.make(gym_id, **gym_kwargs)`), in worker processes by default
+(`--eval.use_async_envs=true`), and takes `lerobot-eval`'s video frames from the first RGB
+observation. `sim_settings()` here declares the observations (so nothing is built to describe the
+env), absolute joint targets (`control_mode="position"`) with gym-aloha's joint names, and turns on
+the env's video frame (`pixels["video"]`, `--env.video`).
+"""
 
 from dataclasses import dataclass, field
+from typing import Any
 
+from gym_aloha.constants import JOINTS
 from lerobot.configs.types import FeatureType, PolicyFeature
-from lerobot.envs.configs import EnvConfig
+from lerobot.envs.configs import EnvConfig, _gym_settings
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from .constants import (
@@ -15,6 +25,8 @@ from .constants import (
     EPISODE_STEPS,
     OBS_TYPES,
     RENDER_PROFILES,
+    TOP_CAMERA,
+    VIDEO_KEY,
 )
 from .recording import Recording
 
@@ -33,11 +45,17 @@ class ViperAlohaEnvConfig(EnvConfig):
             else 480x640).
         render_profile: "faithful" (gym-aloha's look) or "fast" (no shadows, no multisampling;
             default: the recording's, else "fast").
-        video_height / video_width: size of the frames `render()` gives lerobot-eval for its
-            videos (240x320 by default, a quarter of the camera's pixels at 480x640). lerobot-eval
-            keeps every rendered frame of a batch in memory and its CLI cannot turn videos off, so
-            this size, not the policy's, sets the evaluation's memory: 50 parallel episodes of 400
-            steps hold 50 x 400 frames (18 GB at 480x640, 4.6 GB at 240x320).
+        video_height / video_width: size of lerobot-eval's video frames (240x320 by default, a
+            quarter of the camera's pixels at 480x640): the env renders the top camera at this size
+            into the observation (`pixels["video"]`, `observation.images.video`), first, where
+            LeRobot 0.7.1 takes its video frames from, for every obs_type ("state" included).
+            lerobot-eval keeps every video frame of a batch in memory and its CLI cannot turn
+            videos off, so this size, not the policy's, sets the evaluation's memory: 50 parallel
+            episodes of 400 steps hold 50 x 400 frames (18 GB at 480x640, 4.6 GB at 240x320).
+        video: put that video frame into the observation (default True). Without it a camera env's
+            videos are its policy camera at the camera size, and a state-only env has no RGB
+            observation, which lerobot-eval needs for its videos; `--robot.type=sim` records it as
+            a camera named "video" (`--robot.env.video=false` leaves it out).
         recording: a dataset folder made by viper-record; the render profile and image size
             then come from it (`meta/viper_recording.json`), so evaluation renders exactly as the
             demonstrations were rendered. A value given as well must agree with it (refused
@@ -54,6 +72,7 @@ class ViperAlohaEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     video_height: int = DEFAULT_VIDEO_SIZE[0]
     video_width: int = DEFAULT_VIDEO_SIZE[1]
+    video: bool = True
     recording: str | None = None
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))})
@@ -102,6 +121,8 @@ class ViperAlohaEnvConfig(EnvConfig):
 
     @property
     def package_name(self) -> str:
+        # LeRobot 0.7.1 no longer imports it: a worker imports the gym id's namespace when the id
+        # is not registered there (see `tasks.__init__`, which makes the ids reach the workers).
         return "lerobot_policy_viper.tasks"
 
     @property
@@ -118,5 +139,33 @@ class ViperAlohaEnvConfig(EnvConfig):
             "render_profile": self.render_profile,
             "visualization_height": self.video_height,
             "visualization_width": self.video_width,
+            "video_in_observation": self.video,
             "max_episode_steps": self.episode_length,
         }
+
+    def observation_shapes(self) -> dict[str, tuple[int, ...]]:
+        """The observations the env gives LeRobot (its keys after `canonical_observation`), in order."""
+        from .tasks import get_task
+
+        shapes: dict[str, tuple[int, ...]] = {}
+        if self.video:
+            shapes[f"{OBS_IMAGES}.{VIDEO_KEY}"] = (self.video_height, self.video_width, 3)
+        if self.obs_type in ("pixels_agent_pos", "all"):
+            shapes[f"{OBS_IMAGES}.{TOP_CAMERA}"] = (self.observation_height, self.observation_width, 3)
+        shapes[OBS_STATE] = (ACTION_DIM,)
+        if self.obs_type in ("state", "all"):
+            shapes[OBS_ENV_STATE] = (get_task(self.task).env_state_dim,)
+        return shapes
+
+    def sim_settings(self) -> dict[str, Any]:
+        """LeRobot 0.7.1's sim settings: gym.make of our id, absolute joint targets named as
+        gym-aloha's (and viper-record's datasets), the task's description as its instruction, and
+        the declared observation shapes."""
+        from .tasks import get_task
+
+        joints = tuple(JOINTS)
+        # The instruction becomes the env's task_description (LeRobot sets it on the gym.make
+        # wrapper, which does not forward the env's own attribute).
+        settings = _gym_settings(self, "position", joints, joints, get_task(self.task).description)
+        return {**settings, "robot_type": "aloha",
+                "features": {**{k: list(v) for k, v in self.observation_shapes().items()}, ACTION: [ACTION_DIM]}}

@@ -12,9 +12,16 @@ an empty folder: every episode decoded once on first use, included in the time) 
 "frame_cache" (the same files, warm). The caches are off on every other path (LeRobot as is);
 each cache path is skipped, with the reason, where the cache does not install on the installed
 LeRobot. Windows come from LeRobot's own resolver (`lerobot.datasets.factory.resolve_delta_timestamps`).
-One DataLoader process (`--num-workers 0`), `--batch-size` samples a batch (the state preset's 32),
-random samples with a fixed seed, uint8 frames; `--repeats` rounds, the order of the paths
-alternating, the median reported.
+One DataLoader process (`--num-workers 0`), batches of each config's `batch_size` (state 32,
+camera 16; `--batch-size` overrides), random samples with a fixed seed, uint8 frames; `--repeats`
+rounds, the order of the paths alternating, the median reported. Each round also times
+`--step-steps` training steps of the config's model on one batch (preprocessor, forward, backward,
+clipping, optimizer; no reading), so that each path's `share_of_step_pct` (a batch's reading
+against reading plus step, as at `num_workers` 0) compares within the run. The step is timed with
+torch's threads and with one: on a machine shared with other work, a multi-threaded step slows far
+more than the one-threaded reading, so the share against the one-thread step, and its bound for a
+two-thread step (`share_bound_two_threads_pct`: a second thread at most halves the step), are
+what carries over to an uncontended machine.
 
     .venv/bin/python benchmarks/bench_dataloader.py [--state-data <state recording>] [--data <camera recording>] \\
         [--samples 640] [--camera-samples 192] [--repeats 3] [--paths ...] [--note "..."] [--out F]
@@ -91,9 +98,10 @@ def ms_per_sample(root, delta, n_samples: int, batch_size: int, num_workers: int
     return 1000 * (time.perf_counter() - start) / n_samples, frames / n_samples
 
 
-def step_ms(root, delta, config: Path, batch_size: int, n_steps: int) -> float:
+def step_ms(root, delta, config: Path, batch_size: int, n_steps: int, threads: int | None = None) -> float:
     """Median ms of one training step of `config`'s Viper on a batch of `batch_size` (LeRobot's
-    preprocessor, forward, backward, gradient clipping, optimizer step; no data reading)."""
+    preprocessor, forward, backward, gradient clipping, optimizer step; no data reading), with
+    torch's threads (`threads`: that many for the step)."""
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     ds = LeRobotDataset(repo_id="local/bench", root=root, delta_timestamps=delta)
@@ -105,15 +113,19 @@ def step_ms(root, delta, config: Path, batch_size: int, n_steps: int) -> float:
                                          generator=torch.Generator().manual_seed(0))
     raw = next(iter(loader))
     policy.train()
-    times = []
-    for _ in range(n_steps + 1):  # the first is warm-up
-        start = time.perf_counter()
-        loss, _ = policy.forward(pre(dict(raw)))
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)
-        optimizer.step()
-        optimizer.zero_grad()
-        times.append(1000 * (time.perf_counter() - start))
+    times, default = [], torch.get_num_threads()
+    torch.set_num_threads(threads or default)
+    try:
+        for _ in range(n_steps + 1):  # the first is warm-up
+            start = time.perf_counter()
+            loss, _ = policy.forward(pre(dict(raw)))
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)
+            optimizer.step()
+            optimizer.zero_grad()
+            times.append(1000 * (time.perf_counter() - start))
+    finally:
+        torch.set_num_threads(default)
     return statistics.median(times[1:])
 
 
@@ -130,7 +142,7 @@ def build_frames(ds) -> None:
             frame_cache.frames_of(ds.reader).frames(key, ep)
 
 
-def measure(path: str, root: Path, delta: dict, args, n_samples: int) -> dict:
+def measure(path: str, root: Path, delta: dict, args, n_samples: int, batch_size: int) -> dict:
     """One timed pass of `path`, the caches installed only where the path names one."""
     if path == "torchcodec" and not torchcodec_loads():
         return {"unavailable": "torchcodec cannot load here (no system FFmpeg libraries it was built for)"}
@@ -150,7 +162,7 @@ def measure(path: str, root: Path, delta: dict, args, n_samples: int) -> dict:
                 shutil.rmtree(frame_cache.cache_dir_for(root), ignore_errors=True)
             else:
                 warm = build_frames
-        ms, frames = ms_per_sample(root, delta, n_samples, args.batch_size, args.num_workers, backend, warm)
+        ms, frames = ms_per_sample(root, delta, n_samples, batch_size, args.num_workers, backend, warm)
     finally:
         window_cache.uninstall()
         frame_cache.uninstall()
@@ -190,9 +202,9 @@ def main():
     ap.add_argument("--camera-config", type=Path, default=ROOT / "configs" / "viper_cpu_pixels.json")
     ap.add_argument("--samples", type=int, default=640, help="samples per window path and round")
     ap.add_argument("--camera-samples", type=int, default=192, help="samples per camera path and round")
-    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--batch-size", type=int, default=None, help="default: each config's (state 32, camera 16)")
     ap.add_argument("--step-steps", type=int, default=5,
-                    help="timed training steps of --state-config's model per round (0: none), for the data share")
+                    help="timed training steps of each config's model per round (0: none), for the data share")
     ap.add_argument("--repeats", type=int, default=3, help="rounds (the order of the paths alternates)")
     ap.add_argument("--height", type=int, default=96)
     ap.add_argument("--width", type=int, default=128)
@@ -209,7 +221,7 @@ def main():
 
     before = shared_with()
     result = {"command": "benchmarks/bench_dataloader.py " + " ".join(sys.argv[1:]).replace(str(ROOT) + "/", ""),
-              "machine": machine(), "commit": commit(), "note": args.note, "batch_size": args.batch_size,
+              "machine": machine(), "commit": commit(), "note": args.note,
               "num_workers": args.num_workers, "repeats": args.repeats}
     with tempfile.TemporaryDirectory() as tmp:
         os.environ[frame_cache.ENV_DIR] = str(Path(tmp) / "frames")  # the run's frame files go with it
@@ -222,7 +234,7 @@ def main():
             result["windows"] = {"config": str(args.state_config.resolve().relative_to(ROOT)),
                                  "episodes": meta.total_episodes, "frames": meta.total_frames,
                                  "samples": args.samples, "window_lengths": {k: len(v) for k, v in delta.items()}}
-            groups.append(("windows", window_paths, root, delta, args.samples))
+            groups.append(("windows", window_paths, root, delta, args.samples, args.state_config))
         if camera_paths:
             root, meta = dataset(args.data, Path(tmp), "camera", (args.height, args.width))
             if TOP_CAMERA not in meta.video_keys:
@@ -233,27 +245,36 @@ def main():
                                 "frames": meta.total_frames, "samples": args.camera_samples,
                                 "frame_cache_backend": args.frame_cache_backend,
                                 "window_lengths": {k: len(v) for k, v in delta.items()}}
-            groups.append(("camera", camera_paths, root, delta, args.camera_samples))
-        for name, paths, root, delta, n in groups:
+            groups.append(("camera", camera_paths, root, delta, args.camera_samples, args.camera_config))
+        for name, paths, root, delta, n, config in groups:
+            batch_size = args.batch_size or int(json.loads(config.read_text()).get("batch_size", 32))
+            result[name]["batch_size"] = batch_size
             rounds = []
-            steps = []
+            steps, steps_1 = [], []
             for i in range(args.repeats):
                 rounds.append({})
                 for path in (paths if i % 2 == 0 else paths[::-1]):
-                    rounds[-1][path] = measure(path, root, delta, args, n)
+                    rounds[-1][path] = measure(path, root, delta, args, n, batch_size)
                     print(name, i, path, rounds[-1][path], flush=True)
-                if name == "windows" and args.step_steps:
-                    steps.append(step_ms(root, delta, args.state_config, args.batch_size, args.step_steps))
-                    print(name, i, "step_ms", round(steps[-1], 1), flush=True)
+                if args.step_steps:
+                    steps.append(step_ms(root, delta, config, batch_size, args.step_steps))
+                    steps_1.append(step_ms(root, delta, config, batch_size, args.step_steps, threads=1))
+                    print(name, i, "step_ms", round(steps[-1], 1), "one thread", round(steps_1[-1], 1), flush=True)
             result[name]["paths"] = median_rows(rounds)
             if steps:  # what a batch's reading adds to a training step at num_workers 0, per path
-                step = statistics.median(steps)
-                result[name]["step"] = {"ms": round(step, 1), "rounds_ms": [round(x, 1) for x in steps]}
+                step, step_1 = statistics.median(steps), statistics.median(steps_1)
+                result[name]["step"] = {"ms": round(step, 1), "rounds_ms": [round(x, 1) for x in steps],
+                                        "threads": torch.get_num_threads(), "one_thread_ms": round(step_1, 1),
+                                        "one_thread_rounds_ms": [round(x, 1) for x in steps_1]}
                 for row in result[name]["paths"].values():
                     if "ms_per_sample" in row:
-                        batch = args.batch_size * row["ms_per_sample"]
+                        batch = batch_size * row["ms_per_sample"]
                         row["ms_per_batch"] = round(batch, 2)
                         row["share_of_step_pct"] = round(100 * batch / (step + batch), 2)
+                        # Contention slows a multi-threaded step more than the one-threaded reading; a
+                        # one-threaded step slows as the reading does, and two threads at most halve it.
+                        row["share_of_one_thread_step_pct"] = round(100 * batch / (step_1 + batch), 2)
+                        row["share_bound_two_threads_pct"] = round(100 * batch / (step_1 / 2 + batch), 2)
     window_cache.install()
     frame_cache.install()
     result["shared_with"] = {"before": before, "after": shared_with()}

@@ -6,7 +6,7 @@ comparing the longer grid's cells that trained on different CPU models.
 
     .venv/bin/python benchmarks/bench_camera_step.py --data outputs/bench/data/TransferCube-v0_cam96x128 \\
         [--steps 30] [--policies viper act] [--variant "viper_g4 --policy.windows_per_sample=4 --batch_size=4"] \\
-        [--act-variant "act_bf16 --policy.use_amp=true"] \\
+        [--act-variant "act_bf16 --accelerator.mixed_precision=bf16"] \\
         [--note "nothing else running"]
     .venv/bin/python benchmarks/bench_camera_step.py --track state --data outputs/bench/data/Insertion-v0_state \\
         --steps 60 --log-freq 10

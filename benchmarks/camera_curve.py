@@ -66,7 +66,7 @@ LR_3E4 = ("--policy.optimizer_lr=3e-4", "--policy.optimizer_lr_backbone=3e-4")
 def act_flags(lr: str = "1e-4") -> tuple[str, ...]:
     return ("--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", *sizes.flags(sizes.ACT),
             f"--policy.optimizer_lr={lr}", f"--policy.optimizer_lr_backbone={lr}", "--batch_size=32",
-            "--num_workers=2", "--seed=1000", "--log_freq=50", "--wandb.enable=false")
+            "--num_workers=2", "--seed=1000", "--log_freq=50", "--trackio.enable=false")
 
 
 ACT_FLAGS = act_flags()
@@ -79,7 +79,7 @@ def act_cosine(lr: str = "1e-4") -> tuple[str, ...]:
 
 
 ACT_COSINE = act_cosine()
-BF16 = "--policy.use_amp=true"  # bf16 autocast in training
+BF16 = "--accelerator.mixed_precision=bf16"  # bf16 autocast in training (LeRobot 0.7.1's switch)
 POLICIES = {
     "viper": {
         "flags": [*PIXELS_PRESET_V1],
@@ -106,7 +106,7 @@ POLICIES = {
         "flags": [PIXELS_PRESET, *LR_3E4, *VIPER_COSINE],
         "s_per_step": 3.1,
     },
-    # The same under bf16 autocast (`--policy.use_amp=true`), for CPUs with bf16 in hardware
+    # The same under bf16 autocast (`--accelerator.mixed_precision=bf16`), for CPUs with bf16 in hardware
     # (AVX512-BF16 or AMX); evaluation stays fp32 for every run.
     "viper_lr3e-4_cos_bf16": {
         "flags": [PIXELS_PRESET, *LR_3E4, *VIPER_COSINE, BF16],

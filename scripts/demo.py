@@ -99,7 +99,7 @@ def train(args, data: Path) -> tuple[Path, float]:
     if args.steps:
         cmd.append(f"--steps={args.steps}")
     if args.bf16:
-        cmd.append("--policy.use_amp=true")
+        cmd.append("--accelerator.mixed_precision=bf16")
     wall = run(cmd, args.out / "logs" / "train.log")
     stamp.write_text(json.dumps(settings))
     return ckpt, wall
@@ -166,7 +166,7 @@ def main() -> int:
     ap.add_argument("--image-size", default=None, help="HxW of the camera, 'none' for state input (default: the preset's)")
     ap.add_argument("--steps", type=int, default=None, help="override the preset's training steps")
     ap.add_argument("--bf16", choices=("auto", "on", "off"), default="auto",
-                    help="train under bf16 autocast (--policy.use_amp=true); auto: where the CPU has bf16 in hardware")
+                    help="train under bf16 autocast (--accelerator.mixed_precision=bf16); auto: where the CPU has bf16 in hardware")
     ap.add_argument("--eval-episodes", type=int, default=50)
     ap.add_argument("--eval-batch", type=int, default=50, help="episodes run side by side in lerobot-eval")
     ap.add_argument("--eval-steps", type=int, default=None,

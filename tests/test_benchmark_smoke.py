@@ -45,10 +45,11 @@ def test_bench_dataloader_on_a_recorded_dataset(tmp_path):
 
     data, out = tmp_path / "data", tmp_path / "decoding.json"  # one recorded episode, video storage
     run([BIN / "viper-record", "--task", "TransferCube-v0", "--episodes", "1", "--image-size", "48x64", "--root", data])
-    run(script("bench_dataloader", "--data", data, "--height", "48", "--width", "64", "--samples", "2",
-               "--paths", "as_is", "pyav", "--note", "smoke test", "--out", out), timeout=900)
+    run(script("bench_dataloader", "--data", data, "--camera-samples", "2", "--repeats", "1", "--step-steps", "0",
+               "--paths", "pyav", "frame_cache", "--note", "smoke test", "--out", out), timeout=900)
     result = written(out)
-    assert "machine" in json.dumps(result)
+    assert "machine" in result and "shared_with" in result
+    assert result["camera"]["paths"]["pyav"]["camera_frames_per_sample"] == 10
 
 
 @pytest.mark.slow
@@ -107,7 +108,7 @@ def test_camera_curve_reports_the_command_a_run_ran_and_searches_acts_rate_whole
     assert cc.recorded_command(Args, "act") == ".venv/bin/lerobot-train --steps=1234"
     assert "--steps=1800" in cc.recorded_command(Args, "act_cos")  # not run: the command it would run
     flags = cc.POLICIES["act_lr3e-4_cos_bf16"]["flags"]
-    assert {"--policy.optimizer_lr_backbone=3e-4", "--optimizer.lr=3e-4", "--policy.use_amp=true"} <= set(flags)
+    assert {"--policy.optimizer_lr_backbone=3e-4", "--optimizer.lr=3e-4", "--accelerator.mixed_precision=bf16"} <= set(flags)
     assert not any(f.endswith("=1e-4") and "lr" in f for f in flags)
 
 

@@ -27,8 +27,10 @@ def test_demo_pipeline_at_toy_scale(demo_run):
     assert Path(summary["checkpoint"], "model.safetensors").is_file()
     assert (out / "eval" / "eval_info.json").is_file() and (out / "logs" / "train.log").is_file()
     assert "== Viper demo ==" in proc.stdout and "success rate" in proc.stdout
-    amp = "--policy.use_amp=true" in proc.stdout  # the stage's command line is printed
+    amp = "--accelerator.mixed_precision=bf16" in proc.stdout  # the stage's command line is printed
     assert summary["bf16_training"] is amp
+    trained = json.loads(Path(summary["checkpoint"], "train_config.json").read_text())
+    assert trained["accelerator"]["mixed_precision"] == ("bf16" if amp else "no")  # LeRobot 0.7.1's switch took it
 
 
 def test_demo_second_run_reuses_dataset_and_policy(demo_run):
@@ -86,7 +88,7 @@ def test_accelerate_launch_with_two_cpu_processes(tmp_path, tiny_dataset_root):
          "--policy.n_heads=4", "--policy.dim_feedforward=64", "--policy.n_layers=2", "--policy.horizon=8",
          "--policy.proprio_history=10", "--policy.image_history_frames=3", "--policy.image_history_stride=3",
          "--policy.image_target_steps=[4,8]", "--steps=3", "--batch_size=2", "--num_workers=0", "--save_freq=3",
-         f"--output_dir={out}", "--wandb.enable=false"])
+         f"--output_dir={out}", "--trackio.enable=false"])
     assert (out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
 
 
@@ -112,7 +114,7 @@ def test_act_and_diffusion_train_and_evaluate_in_the_same_harness(tmp_path):
          "--image-size", "64x96"])
     common = ["--dataset.repo_id=local/viper_aloha", f"--dataset.root={data}", "--policy.push_to_hub=false",
               "--policy.device=cpu", "--steps=2", "--batch_size=2", "--num_workers=0", "--save_freq=2",
-              "--wandb.enable=false"]
+              "--trackio.enable=false"]
     run([BIN / "lerobot-train", "--policy.type=act", "--policy.pretrained_backbone_weights=null",
          "--policy.dim_model=64", "--policy.n_heads=4", "--policy.dim_feedforward=128", "--policy.chunk_size=10",
          "--policy.n_action_steps=10", *common, f"--output_dir={tmp_path / 'act'}"])

@@ -156,7 +156,7 @@ def test_lerobot_eval_and_the_closed_loop_with_the_exported_folder_match_pytorch
          "--root", data])
     run([BIN / "lerobot-train", "--policy.type=viper", *small_cli_flags(), "--dataset.repo_id=local/viper_aloha",
          f"--dataset.root={data}", "--steps=20", "--batch_size=4", "--num_workers=0", "--save_freq=20",
-         "--log_freq=10", f"--output_dir={tmp_path / 'train'}", "--wandb.enable=false"])
+         "--log_freq=10", f"--output_dir={tmp_path / 'train'}", "--trackio.enable=false"])
     ckpt = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
     proc = run([BIN / "viper-export", "--checkpoint", ckpt, "--out", tmp_path / "onnx"])
     assert "planner.onnx" in proc.stdout

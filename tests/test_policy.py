@@ -124,7 +124,7 @@ def test_image_targets_are_detached_and_in_token_order():
 # ------------------------------------------------------------------------------ inference
 @pytest.mark.parametrize("kind", ["image", "env"])
 def test_trains_and_acts_under_bf16_autocast(kind):
-    """`--policy.use_amp=true`: lerobot-train runs the forward and lerobot-eval select_action under
+    """`--accelerator.mixed_precision=bf16` (lerobot-train) and `--policy.use_amp=true` (lerobot-eval) run the forward and select_action under
     torch.autocast, bf16 on a CPU (the image targets once failed there: bf16 written into fp32)."""
     policy = make_policy(**({} if kind == "image" else {"image": None, "env_dim": 7}))
     batch = random_training_batch(policy.config)

@@ -51,6 +51,24 @@ def test_cli_records_a_dataset_lerobot_loads(recorded):
     assert not any(p.name.startswith(".") for p in root.parent.iterdir())  # no staging left
 
 
+ENCODER_CHATTER = ("Svt[", "[mp4 @", "Map:")  # SVT-AV1's banner, libav's muxer, `datasets` progress bars
+
+
+@pytest.mark.slow
+def test_cli_shows_its_progress_and_summary_and_logs_the_encoders_output(recorded, tmp_path):
+    root, proc = recorded
+    terminal = proc.stdout + proc.stderr
+    assert not [line for line in terminal.splitlines() if any(c in line for c in ENCODER_CHATTER)]
+    assert "recording StackCube-v0" in proc.stderr and "2/2" in proc.stderr  # the progress bar
+    log = root.with_name(f"{root.name}.record.log")
+    assert f"encoder and dataset-writer output: {log}" in proc.stdout
+    assert "Svt[" in log.read_text()  # the encoder did talk, into the log
+    verbose = run_cli("--task", "TransferCube-v0", "--episodes", "1", "--root", str(tmp_path / "v"),
+                      "--image-size", "32x48", "--verbose")
+    assert verbose.returncode == 0 and "Svt[" in verbose.stdout + verbose.stderr
+    assert not (tmp_path / "v.record.log").exists()
+
+
 @pytest.mark.slow
 def test_env_state_is_opt_in_for_camera_recordings_and_always_in_state_ones(tmp_path):
     with_poses = record_dataset(RecordingConfig(task="TransferCube-v0", episodes=1, root=tmp_path / "cam",

@@ -163,7 +163,7 @@ def trained(tmp_path_factory):
         [BIN / "lerobot-train", "--dataset.repo_id=local/viper_aloha", f"--dataset.root={data}", "--policy.type=viper",
          "--policy.push_to_hub=false", "--policy.device=cpu", "--policy.dim_model=32", "--policy.n_heads=4",
          "--policy.dim_feedforward=64", "--policy.n_layers=2", "--steps=3", "--batch_size=4", "--num_workers=0",
-         "--save_freq=3", f"--output_dir={out}", "--wandb.enable=false"],
+         "--save_freq=3", f"--output_dir={out}", "--trackio.enable=false"],
     ):
         run(cmd)
     return out / "checkpoints" / "last" / "pretrained_model", data

@@ -656,7 +656,7 @@ class ViperPolicy(PreTrainedPolicy):
         if needed.numel() and mask.any():
             encoded = norm(self.model.camera_features([batch[k][:, needed][mask] for k in keys], target=True))
             rest = table.new_zeros(b, needed.numel(), p, self.model.extero_channels)
-            rest[mask] = encoded.to(table.dtype)  # bf16 under autocast (--policy.use_amp=true)
+            rest[mask] = encoded.to(table.dtype)  # bf16 under autocast (--accelerator.mixed_precision=bf16)
             table[:, needed] = rest
         table[~real] = 0
         return table
@@ -675,6 +675,14 @@ class ViperPolicy(PreTrainedPolicy):
     def update(self) -> None:
         """Called by lerobot-train after every optimizer step: moves the EMA target encoder."""
         self.model.update_target_encoder()
+
+    # ---- serving
+    def chunk_inference_spec(self):
+        """LeRobot 0.7.1's serving contract: plans read step-indexed histories, so not current-observation-only
+        (LeRobot's stock runner refuses it; `deploy.runner.ViperRunner` serves it)."""
+        from .deploy.runner import viper_chunk_spec
+
+        return viper_chunk_spec(self.config)
 
     # ---- checkpoints and the hub
     def generate_model_card(self, train_config=None, dataset_meta=None):

@@ -72,7 +72,7 @@ class PolicySpec:
     compare_to: str = "viper"
 
 
-COMMON = ("--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=2",
+COMMON = ("--policy.device=cpu", "--policy.push_to_hub=false", "--trackio.enable=false", "--num_workers=2",
           "--log_freq=50")
 # viper-bench's Viper executes the paper's mode (mu = 1, no ensembling) whatever a preset's default is, so that
 # its cells stay comparable across preset changes; the other execution modes are the REPLANNING variants.

@@ -1,10 +1,17 @@
 """`viper-record`: record scripted demonstrations of a task into a LeRobotDataset.
 
     viper-record --task StackCube-v0 --episodes 50 --root data/stack_cube --image-size 96x128
+
+The terminal shows the progress bar and the summary. What the video encoder and LeRobot's dataset
+writer print while the episodes are encoded (SVT-AV1's banner for every episode, libav's muxer
+notes, `datasets` progress bars) goes to a log file beside the dataset (`<root>.record.log`,
+`--log` to choose it), or to the terminal with `--verbose`.
 """
 
 import argparse
+import contextlib
 import ctypes
+import os
 import sys
 from pathlib import Path
 
@@ -41,7 +48,38 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--max-attempts", type=int, default=None, help="give up after this many (default 3N+10)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --root")
+    p.add_argument("--log", type=Path, default=None,
+                   help="file for the encoder's and dataset writer's output (default: <root>.record.log)")
+    p.add_argument("--verbose", action="store_true", help="show the encoder's output on the terminal instead")
     return p
+
+
+@contextlib.contextmanager
+def output_to(log: Path):
+    """Send everything this process writes to its stdout and stderr file descriptors (C libraries
+    included: the encoder writes there directly, not through Python) to `log`; yield a text
+    stream on the terminal's stderr for the progress bar. Python's own streams are flushed first
+    so nothing written before lands in the log, and the descriptors are restored on exit."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = {fd: os.dup(fd) for fd in (1, 2)}
+    terminal = os.fdopen(os.dup(saved[2]), "w", buffering=1)
+    try:
+        with open(log, "ab") as f:
+            for fd in saved:
+                os.dup2(f.fileno(), fd)
+            try:
+                yield terminal
+            finally:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                for fd, copy in saved.items():
+                    os.dup2(copy, fd)
+    finally:
+        terminal.close()
+        for copy in saved.values():
+            os.close(copy)
 
 
 def _interrupted(root) -> int:
@@ -58,7 +96,12 @@ def main(argv: list[str] | None = None) -> int:
                               render_profile=args.render_profile, seed=args.seed,
                               workers=args.workers, storage=args.storage, overwrite=args.overwrite,
                               max_attempts=args.max_attempts)
-        summary = record_dataset(cfg)
+        if args.verbose:
+            summary = record_dataset(cfg)
+        else:
+            log = args.log or args.root.with_name(f"{args.root.name}.record.log")
+            with output_to(log) as terminal:
+                summary = record_dataset(cfg, progress_file=terminal)
     except ctypes.ArgumentError as e:  # Ctrl-C inside a ctypes call (EGL rendering) arrives wrapped
         if not isinstance(e.__context__, KeyboardInterrupt) and "KeyboardInterrupt" not in str(e):
             raise
@@ -73,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
           f"({summary.frames_per_s:.0f} frames/s) -> {summary.root}")
     if summary.failed_seeds:
         print(f"failed seeds: {summary.failed_seeds}")
+    if not args.verbose:
+        print(f"encoder and dataset-writer output: {log}")
     return 0
 
 

@@ -156,8 +156,9 @@ def _add_episode(ds: LeRobotDataset, ep: Episode, description: str) -> None:
     ds.save_episode()
 
 
-def record_dataset(cfg: RecordingConfig, progress: bool = True) -> RecordingSummary:
-    """Record `cfg.episodes` successful demonstrations into a finalised dataset at `cfg.root`."""
+def record_dataset(cfg: RecordingConfig, progress: bool = True, progress_file=None) -> RecordingSummary:
+    """Record `cfg.episodes` successful demonstrations into a finalised dataset at `cfg.root`;
+    the progress bar (unless `progress` is False) goes to `progress_file` (default: stderr)."""
     if cfg.root.exists() and not cfg.overwrite:
         raise FileExistsError(f"{cfg.root} already exists; pass overwrite=True (--overwrite) to replace it.")
     staging = cfg.root.with_name(f".{cfg.root.name}.partial")
@@ -170,7 +171,8 @@ def record_dataset(cfg: RecordingConfig, progress: bool = True) -> RecordingSumm
         ds = LeRobotDataset.create(cfg.repo_id, fps=CONTROL_FPS, root=staging, robot_type="aloha",
                                    features=dataset_features(cfg.task, cfg.image_size, cfg.storage, cfg.env_state),
                                    use_videos=cfg.storage == "video")
-        bar = tqdm(total=cfg.episodes, desc=f"recording {cfg.task}", unit="episode", disable=not progress)
+        bar = tqdm(total=cfg.episodes, desc=f"recording {cfg.task}", unit="episode", disable=not progress,
+                   file=progress_file)
         with contextlib.closing(_attempts(cfg)) as episodes:  # closing stops in-flight attempts
             for ep in episodes:
                 attempts += 1

@@ -1,6 +1,7 @@
 """The task suite: gymnasium API, rewards, determinism, gym-aloha equivalence, LeRobot env type."""
 
 import pickle
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -389,3 +390,49 @@ def test_rendering_without_close_exits_quietly():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=SUBPROCESS_ENV, timeout=300)
     assert proc.returncode == 0 and "rendered" in proc.stdout, proc.stderr[-2000:]
     assert "Exception ignored" not in proc.stderr and "Renderer" not in proc.stderr, proc.stderr[-2000:]
+
+
+# ------------------------------------------------------------------------------ lerobot-eval end to end
+@pytest.mark.slow  # the real command lines: lerobot-train (2 steps), then lerobot-eval with its defaults
+@pytest.mark.parametrize("obs_type", ["pixels_agent_pos", "state"])
+def test_lerobot_eval_with_its_default_async_envs_writes_success_and_a_video_per_episode(tmp_path, obs_type):
+    """`lerobot-eval --env.type=viper_aloha` as LeRobot 0.7.1 runs it by default: every env in a
+    fresh worker process (`--eval.use_async_envs` left at true), success from info["is_success"],
+    and one video per episode at the env's video size, for the camera env and the state-only env."""
+    import json
+
+    import av
+    from helpers import BIN, run, small_cli_flags
+
+    from lerobot_policy_viper.testing import make_synthetic_dataset
+
+    state = obs_type == "state"
+    task = "TransferCube-v0"
+    data = tmp_path / "data"
+    make_synthetic_dataset(data, repo_id="local/tiny", n_episodes=2, length=30,
+                           env_dim=get_task(task).env_state_dim if state else None,
+                           image_size=None if state else (48, 64))
+    run([BIN / "lerobot-train", "--policy.type=viper", *small_cli_flags(), "--dataset.repo_id=local/tiny",
+         f"--dataset.root={data}", "--steps=2", "--batch_size=2", "--num_workers=0", "--save_freq=2",
+         "--log_freq=1", f"--output_dir={tmp_path / 'train'}", "--trackio.enable=false"])
+    ckpt = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    env_flags = ["--env.obs_type=state"] if state else ["--env.observation_height=48", "--env.observation_width=64"]
+    out = tmp_path / "eval"
+    proc = run([BIN / "lerobot-eval", f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=viper_aloha",
+                f"--env.task={task}", *env_flags, "--env.episode_length=20", "--eval.n_episodes=2", "--eval.batch_size=2", "--seed=100000",
+                f"--output_dir={out}"])
+    assert "async=True" in proc.stdout + proc.stderr  # LeRobot's default, not turned off here
+    info = json.loads((out / "eval_info.json").read_text())
+    overall, (per_task,) = info["overall"], info["per_task"]
+    assert overall["n_episodes"] == 2 and per_task["task_group"] == task
+    successes = per_task["metrics"]["successes"]
+    assert len(successes) == 2 and all(isinstance(s, bool) for s in successes)
+    assert overall["n_success"] == sum(successes) and overall["pc_success"] == 50.0 * sum(successes)
+    assert [ep["success"] for ep in per_task["metrics"]["per_episode"]] == successes
+    videos = [Path(p) for p in overall["video_paths"]]
+    assert [p.name for p in videos] == ["eval_episode_0.mp4", "eval_episode_1.mp4"]
+    for path in videos:
+        with av.open(str(path)) as container:
+            frames = list(container.decode(video=0))
+        assert frames and (frames[0].height, frames[0].width) == (240, 320)  # the env's video size
+    assert "red cube" in json.loads((out / "task_descriptions.json").read_text())[f"{task}_0"]

@@ -1,40 +1,38 @@
-"""Viper on LeRobot's robot paths: its async policy server and robot client over real gRPC on
-localhost, with a real checkpoint from a small `lerobot-train` run on a 6-joint, two-camera
-(96x128 front, 72x96 wrist) dataset, driven through the plugin's mock robot."""
+"""Viper on LeRobot 0.7.1's robot paths, with a real checkpoint from a small `lerobot-train` run on
+a 6-joint, two-camera (96x128 front, 72x96 wrist) dataset: the runner that places observations at
+the robot's steps, `viper-policy-server` with LeRobot's own remote client over Zenoh on
+127.0.0.1, `lerobot-rollout --inference.type=remote` and the synchronous `lerobot-rollout`, all on
+the plugin's mock robot."""
 
-import logging
+import re
 import socket
-import threading
+import subprocess
 import time
+import uuid
 
 import numpy as np
 import pytest
 import torch
-from helpers import BIN, run, small_cli_flags
+from helpers import BIN, SUBPROCESS_ENV, run, small_cli_flags
+from lerobot.inference import ExecutionMode, ObservationSnapshot, PolicyRunner
+from lerobot.inference.execution import ChunkRequest
+from lerobot.inference.factory import RemoteInferenceConfig
+from lerobot.policies import make_pre_post_processors, prepare_observation_for_inference
+from lerobot.policies.rtc.action_queue import QueueSnapshot
+from lerobot.remote_inference import ExecutionConfig, ModelConfig, RemoteClient
+from lerobot.robots.utils import make_robot_from_config
+from lerobot.transport import ZenohConfig
 
-pytest.importorskip("grpc", reason="lerobot[async] (grpcio) is part of the test extra")
-
-from lerobot.async_inference.configs import PolicyServerConfig, RobotClientConfig  # noqa: E402
-from lerobot.async_inference.constants import SUPPORTED_POLICIES  # noqa: E402
-from lerobot.async_inference.helpers import (  # noqa: E402
-    RemotePolicyConfig,
-    TimedObservation,
-    map_robot_keys_to_lerobot_features,
-)
-from lerobot.async_inference.robot_client import RobotClient  # noqa: E402
-from lerobot.policies import make_pre_post_processors, prepare_observation_for_inference  # noqa: E402
-from lerobot.robots.utils import make_robot_from_config  # noqa: E402
-from lerobot.transport import services_pb2  # noqa: E402
-
-from lerobot_policy_viper.deploy import ViperMockConfig  # noqa: E402
-from lerobot_policy_viper.deploy.policy_server import ViperPolicyServer, ViperPolicyServerConfig, start  # noqa: E402
-from lerobot_policy_viper.modeling_viper import ViperPolicy  # noqa: E402
-from lerobot_policy_viper.testing import make_synthetic_dataset  # noqa: E402
+from lerobot_policy_viper.deploy import ViperMockConfig
+from lerobot_policy_viper.deploy.policy_server import ViperServerConfig, load_viper_deployment
+from lerobot_policy_viper.modeling_viper import ViperPolicy
+from lerobot_policy_viper.testing import make_synthetic_dataset
 
 pytestmark = pytest.mark.slow  # trains a checkpoint with lerobot-train
 CAMERAS = {"front": (96, 128), "wrist": (72, 96)}
 JOINTS = [f"joint_{i}.pos" for i in range(6)]
 CHUNK = 8  # the small config's horizon N
+SEMANTICS = "viper_mock/joint_positions"
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +43,7 @@ def checkpoint(tmp_path_factory):
                            env_dim=None, cameras=CAMERAS, state_names=JOINTS, fps=30)
     run([BIN / "lerobot-train", "--dataset.repo_id=local/mock", f"--dataset.root={tmp / 'data'}",
          "--policy.type=viper", *small_cli_flags(), "--steps=4", "--batch_size=2", "--num_workers=0",
-         "--save_freq=4", "--log_freq=2", f"--output_dir={tmp / 'train'}", "--wandb.enable=false"])
+         "--save_freq=4", "--log_freq=2", f"--output_dir={tmp / 'train'}", "--trackio.enable=false"])
     return tmp / "train" / "checkpoints" / "last" / "pretrained_model"
 
 
@@ -55,51 +53,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-class Context:
-    peer = staticmethod(lambda: "test")
-
-
-def robot():
-    r = make_robot_from_config(ViperMockConfig(n_joints=6, cameras={k: list(v) for k, v in CAMERAS.items()}))
-    r.connect()
-    return r
-
-
-def serve_checkpoint(checkpoint, robot_, **flags) -> ViperPolicyServer:
-    """A ViperPolicyServer with the checkpoint loaded through its own SendPolicyInstructions."""
-    server = ViperPolicyServer(ViperPolicyServerConfig(host="127.0.0.1", port=free_port(), fps=30, **flags))
-    server.Ready(services_pb2.Empty(), Context())
-    import pickle
-
-    spec = RemotePolicyConfig("viper", str(checkpoint), map_robot_keys_to_lerobot_features(robot_), CHUNK, "cpu")
-    server.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(spec)), Context())
-    return server
-
-
-def server_chunk(server, raw_obs: dict, step: int) -> torch.Tensor:
-    """Send one observation at `step` (must go) and run the server's inference on it."""
-    server._enqueue_observation(TimedObservation(timestamp=time.time(), timestep=step, observation=raw_obs, must_go=True))
-    obs = server.observation_queue.get_nowait()
-    return torch.stack([a.get_action() for a in server._predict_action_chunk(obs)])
-
-
-def sync_chunks(checkpoint, observations: list[dict]) -> list[torch.Tensor]:
-    """The synchronous loop (LeRobot's `predict_action` path, one observation per step)."""
-    policy = ViperPolicy.from_pretrained(checkpoint)
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
-    policy.reset()
-    chunks = []
-    for raw in observations:
-        frame = {"observation.state": np.array([raw[j] for j in JOINTS], dtype=np.float32),
-                 **{f"observation.images.{c}": raw[c] for c in CAMERAS}}
-        batch = pre(prepare_observation_for_inference(frame, torch.device("cpu")))
-        chunk = policy.predict_action_chunk(batch)
-        chunks.append(torch.stack([post(chunk[:, i]) for i in range(chunk.shape[1])], dim=1)[0])
-    return chunks
+def _config(checkpoint, mu: int, **kw) -> ViperServerConfig:
+    """The server's configuration (mu actions per chunk, 10 Hz) for in-process runners."""
+    return ViperServerConfig(deployment="viper", model=ModelConfig(repo_or_path=str(checkpoint), device="cpu"),
+                             semantics=SEMANTICS, zenoh=ZenohConfig(listen_endpoints=["tcp/127.0.0.1:7447"]),
+                             execution=ExecutionConfig(n_action_steps=mu, action_fps=10, warmup_calls=1), **kw)
 
 
 def mock_observations(n: int) -> list[dict]:
-    r = robot()
+    r = make_robot_from_config(ViperMockConfig(n_joints=6, cameras={k: list(v) for k, v in CAMERAS.items()}))
+    r.connect()
     out = []
     for t in range(n):
         out.append(r.get_observation())
@@ -107,97 +70,162 @@ def mock_observations(n: int) -> list[dict]:
     return out
 
 
-def test_viper_is_registered_with_lerobots_policy_server():
-    assert "viper" in SUPPORTED_POLICIES
+def features(raw: dict) -> dict[str, np.ndarray]:
+    """A robot observation in the serving schema (what LeRobot's rollout sends)."""
+    return {"observation.state": np.array([raw[j] for j in JOINTS], dtype=np.float32),
+            **{f"observation.images.{c}": raw[c] for c in CAMERAS}}
 
 
-def test_server_plans_equal_the_synchronous_loops_when_every_step_is_observed(checkpoint):
-    observations = mock_observations(14)
-    server = serve_checkpoint(checkpoint, robot())
-    assert server.serves_viper
-    served = [server_chunk(server, raw, step) for step, raw in enumerate(observations)]
-    for step, (a, b) in enumerate(zip(served, sync_chunks(checkpoint, observations), strict=True)):
-        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=f"step {step}")
+def snapshot(raw: dict, step: int, generation: int = 0) -> ObservationSnapshot:
+    return ObservationSnapshot(features(raw), time.monotonic(), "mock", 0, uuid.uuid4().hex,
+                               action_cursor=step, execution_generation=generation)
 
 
-def test_server_holds_unobserved_steps(checkpoint):
-    """Sparse observations (steps 0, 4, 5, 11): the server plans as the synchronous loop does on
-    the dense sequence in which each missing step holds the latest observation before it."""
+def sync_chunks(checkpoint, observations: list[dict]) -> list[torch.Tensor]:
+    """The synchronous loop (LeRobot's `predict_action` path, one observation per step), unnormalised."""
+    policy = ViperPolicy.from_pretrained(checkpoint)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    policy.reset()
+    chunks = []
+    for raw in observations:
+        batch = pre(prepare_observation_for_inference(features(raw), torch.device("cpu")))
+        chunk = policy.predict_action_chunk(batch)
+        chunks.append(torch.stack([post(chunk[:, i]) for i in range(chunk.shape[1])], dim=1)[0])
+    return chunks
+
+
+def held(observations: list[dict], sent: list[int]) -> list[dict]:
+    """The dense sequence in which each step not sent holds the latest observation before it."""
+    return [observations[max(s for s in sent if s <= t)] for t in range(max(sent) + 1)]
+
+
+def test_runner_places_observations_at_the_robots_steps(checkpoint):
+    """Every step observed: the served chunks are the synchronous loop's. Steps 0, 4, 5, 11 only:
+    the synchronous loop's on the dense sequence that holds each missing step."""
+    runner, _ = load_viper_deployment(_config(checkpoint, CHUNK))
+    assert runner.capabilities.execution_steps == CHUNK and not runner.capabilities.current_observation_only
     observations = mock_observations(12)
-    server = serve_checkpoint(checkpoint, robot())
-    sent = [0, 4, 5, 11]
-    served = [server_chunk(server, observations[s], s) for s in sent]
-    held = [observations[max(s for s in sent if s <= t)] for t in range(12)]
-    dense = sync_chunks(checkpoint, held)
-    for s, chunk in zip(sent, served, strict=True):
-        torch.testing.assert_close(chunk, dense[s], rtol=0, atol=0, msg=f"step {s}")
-
-
-def test_server_serves_an_onnx_export_with_the_same_chunks(checkpoint, tmp_path):
-    """viper-export's folder, served unchanged: ONNX Runtime plans the chunks PyTorch plans."""
-    from lerobot_policy_viper.export.onnx_export import export_onnx
-
-    export_onnx(checkpoint, tmp_path / "onnx")
-    observations = mock_observations(6)
-    torch_server, onnx_server = serve_checkpoint(checkpoint, robot()), serve_checkpoint(tmp_path / "onnx", robot())
-    assert onnx_server.policy.onnx_model is not None and torch_server.policy.onnx_model is None
+    dense = sync_chunks(checkpoint, observations)
     for step, raw in enumerate(observations):
-        a, b = server_chunk(torch_server, raw, step), server_chunk(onnx_server, raw, step)
-        assert (a - b).abs().max().item() < 1e-4, step  # unnormalised joint targets
+        served = runner.predict(snapshot(raw, step)).canonical_actions
+        torch.testing.assert_close(served, dense[step], rtol=0, atol=0, msg=f"step {step}")
+    runner.reset(full=True)
+    sent = [0, 4, 5, 11]
+    expected = sync_chunks(checkpoint, held(observations, sent))
+    for s in sent:
+        torch.testing.assert_close(runner.predict(snapshot(observations[s], s)).canonical_actions, expected[s],
+                                   rtol=0, atol=0, msg=f"step {s}")
+    assert runner.placed_steps == sent and runner.policy._state_history.steps == sent
 
 
-def test_server_failure_monitor_is_off_by_default_and_raises_its_flag(checkpoint, tmp_path, caplog):
+def test_runner_rejects_bad_input_naming_the_key_and_lerobots_stock_runner_refuses_viper(checkpoint):
+    runner, _ = load_viper_deployment(_config(checkpoint, 4))
+    raw = features(mock_observations(1)[0])
+    with pytest.raises(KeyError, match="observation.images.wrist"):
+        runner.predict(ObservationSnapshot({k: v for k, v in raw.items() if "wrist" not in k}, 0.0, "",
+                                           observation_id="a", action_cursor=0))
+    with pytest.raises(ValueError, match="observation.state"):
+        runner.predict(ObservationSnapshot({**raw, "observation.state": np.zeros(5, np.float32)}, 0.0, "",
+                                           observation_id="b", action_cursor=0))
+    with pytest.raises(ValueError, match="observation_cursor"):  # an append-merge client sends no step
+        runner.predict(ObservationSnapshot(raw, 0.0, "", observation_id="c"))
+    with pytest.raises(ValueError, match="temporal observation sampling"):
+        PolicyRunner(runner.policy, runner.preprocessor, runner.postprocessor, action_interval=0.1,
+                     features=runner.capabilities.features, action_feature=runner.capabilities.action_feature)
+
+
+def test_failure_monitor_is_off_by_default_and_raises_its_flag(checkpoint, tmp_path, caplog):
+    import logging
+
     from lerobot_policy_viper.stability.failure_monitor import SIGNALS_V1, Combination, FailureMonitor
 
-    observations = mock_observations(3)
-    plain = serve_checkpoint(checkpoint, robot())
-    server_chunk(plain, observations[0], 0)
+    raw = mock_observations(1)[0]
+    plain, _ = load_viper_deployment(_config(checkpoint, 4))
+    plain.predict(snapshot(raw, 0))
     assert plain.policy.monitor is None and plain.failure_alarm is False
     n = 2 * len(SIGNALS_V1) + 1  # a combination whose score is 0.5 everywhere: above a 0.4 threshold
     Combination([0.0] * n, [0.0] * n, [1.0] * n, threshold=0.4, false_alarm_target=0.1,
                 signals=SIGNALS_V1).save(tmp_path / "m.json")
-    watched = serve_checkpoint(checkpoint, robot(), failure_monitor=str(tmp_path / "m.json"))
+    cfg = _config(checkpoint, 4, failure_monitor=str(tmp_path / "m.json"))
+    watched, _ = load_viper_deployment(cfg, cfg.failure_monitor)
     assert isinstance(watched.policy.monitor, FailureMonitor) and watched.failure_alarm is False
     with caplog.at_level(logging.WARNING):
-        server_chunk(watched, observations[0], 0)
+        watched.predict(snapshot(raw, 0))
     assert watched.failure_alarm is True and any("failure monitor: alarm at step 0" in r.message for r in caplog.records)
-    watched._reset_server()
+    watched.reset(full=True)  # what a new session does
     assert watched.failure_alarm is False
 
 
-def test_robot_client_drives_a_viper_server_end_to_end(checkpoint):
-    """LeRobot's RobotClient and the ViperPolicyServer over gRPC on localhost, as LeRobot's own
-    tests/async_inference/test_e2e.py, with a real Viper checkpoint: chunks arrive, the mock
-    robot executes them, and the server's histories hold the client's timesteps."""
-    port = free_port()
-    servicer, server = start(PolicyServerConfig(host="127.0.0.1", port=port, fps=30, inference_latency=0.0))
-    client = RobotClient(RobotClientConfig(
-        server_address=f"127.0.0.1:{port}", policy_type="viper", pretrained_name_or_path=str(checkpoint),
-        actions_per_chunk=CHUNK, fps=30, chunk_size_threshold=0.5,
-        robot=ViperMockConfig(n_joints=6, cameras={k: list(v) for k, v in CAMERAS.items()})))
+@pytest.fixture(scope="module")
+def server(checkpoint, tmp_path_factory):
+    """`viper-policy-server` in its own process, listening on 127.0.0.1 (mu = 4 at 10 Hz)."""
+    log = tmp_path_factory.mktemp("server") / "server.log"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen([BIN / "viper-policy-server", "--deployment=viper", f"--model.repo_or_path={checkpoint}",
+                             "--model.device=cpu", f"--semantics={SEMANTICS}", "--execution.n_action_steps=4",
+                             "--execution.action_fps=10", f"--zenoh.listen_endpoints=[{endpoint}]",
+                             "--log_level=DEBUG"], stdout=log.open("w"), stderr=subprocess.STDOUT,
+                            env=SUBPROCESS_ENV)
     try:
-        assert client.start()
-        threads = [threading.Thread(target=client.receive_actions, daemon=True),
-                   threading.Thread(target=client.control_loop, kwargs={"task": ""}, daemon=True)]
-        for t in threads:
-            t.start()
-        deadline = time.time() + 60
-        while client.robot.steps < 30 and time.time() < deadline:
-            time.sleep(0.1)
-        assert client.robot.steps >= 30, f"only {client.robot.steps} actions executed in 60 s"
-        assert servicer.serves_viper and len(servicer._predicted_timesteps) >= 2
-        steps = servicer.policy._state_history.steps
-        assert steps == sorted(steps) and steps[-1] > 0  # placed at the client's timesteps
+        deadline = time.time() + 180
+        while "Policy server ready" not in log.read_text():
+            assert proc.poll() is None, log.read_text()[-3000:]
+            assert time.time() < deadline, "viper-policy-server not ready in 180 s"
+            time.sleep(0.5)
+        yield endpoint, log
     finally:
-        client.stop()
-        servicer.stop()
-        server.stop(grace=None).wait()
+        proc.terminate()
+        proc.wait(30)
+
+
+def planned_steps(log) -> list[int]:
+    return [int(s) for s in re.findall(r"observation (?!warmup)\w+ placed and planned at step (\d+)", log.read_text())]
+
+
+def test_lerobots_remote_client_gets_the_synchronous_plans_over_zenoh(checkpoint, server):
+    """LeRobot's `RemoteClient` (what `lerobot-rollout --inference.type=remote` uses) against the
+    server process: steps 0..7 then 10 and 13, each sent with the robot's step as its cursor; the
+    chunks are the synchronous loop's on the dense sequence that holds the steps not sent."""
+    endpoint, log = server
+    before = len(planned_steps(log))
+    client = RemoteClient.connect(RemoteInferenceConfig(endpoint=endpoint, deployment="viper", semantics=SEMANTICS))
+    try:
+        caps = client.capabilities
+        client.admit(features=caps.features, action_feature=caps.action_feature, semantics=SEMANTICS,
+                     action_interval=0.1, mode="chunk")
+        observations = mock_observations(14)
+        sent = [*range(8), 10, 13]
+        expected = sync_chunks(checkpoint, held(observations, sent))
+        for s in sent:
+            request = ChunkRequest(snapshot(observations[s], s, client.generation),
+                                   QueueSnapshot(client.generation, s, 0, None, None, ()), uuid.uuid4().hex,
+                                   client.generation, ExecutionMode.CHUNK, 0, time.monotonic())
+            chunk = client.infer(request).canonical_actions
+            torch.testing.assert_close(chunk, expected[s][:4], rtol=0, atol=0, msg=f"step {s}")
+    finally:
+        client.close()
+    assert planned_steps(log)[before:] == sent
+
+
+def test_lerobot_rollout_drives_the_server_with_the_mock_robot(server, tmp_path):
+    """`lerobot-rollout --inference.type=remote` (LeRobot's robot client) on the mock robot: actions
+    arrive and are executed, and the server plans at increasing robot steps."""
+    endpoint, log = server
+    before = len(planned_steps(log))
+    proc = run([BIN / "lerobot-rollout", "--strategy.type=base", "--inference.type=remote",
+               "--inference.deployment=viper", f"--inference.semantics={SEMANTICS}",
+               f"--inference.endpoint={endpoint}", "--robot.type=viper_mock", "--fps=10", "--duration=4",
+               "--task=mock"], cwd=tmp_path)
+    out = proc.stdout + proc.stderr
+    steps = planned_steps(log)[before:]
+    assert len(steps) >= 2 and steps == sorted(set(steps)) and steps[-1] > 0, steps
+    sent = re.findall(r"send\s+mean .* (\d+) calls", out)  # the rollout's loop summary: actions sent to the robot
+    assert "Rollout finished" in out and sent and int(sent[-1]) >= 10, out[-3000:]
 
 
 def test_lerobot_rollout_records_an_evaluation_dataset_on_the_mock_robot(checkpoint, tmp_path):
-    """LeRobot 0.6.1's synchronous policy path (`lerobot-rollout`, which replaced `lerobot-record
-    --policy.path`): a Viper checkpoint on the mock robot (6 joints, cameras 96x128 and 72x96),
-    re-planning every 4 steps (mu = 4), writes its evaluation dataset."""
+    """LeRobot's synchronous policy path (`lerobot-rollout`): a Viper checkpoint on the mock robot
+    (6 joints, cameras 96x128 and 72x96), re-planning every 4 steps (mu = 4), writes its dataset."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = tmp_path / "rollout"

@@ -1,5 +1,7 @@
 """LeRobot `Robot`s for deployment paths without hardware: `lerobot-record --robot.type=...` and
-LeRobot's async `robot_client` drive them exactly as they drive an SO-101 or an ALOHA.
+`lerobot-rollout` (synchronous or `--inference.type=remote`) drive them exactly as they drive an
+SO-101 or an ALOHA. Both declare how LeRobot 0.7.1's rollout may hold them while it waits for
+actions (`viper_aloha_sim`: command hold, a no-op; `viper_mock`: position hold).
 
 - `viper_aloha_sim`: one of this package's MuJoCo tasks behind LeRobot's robot interface
   (14 joint positions named as in the recorded datasets, the top camera, actions in the same
@@ -66,6 +68,7 @@ class ViperAlohaSimConfig(RobotConfig):
 class ViperAlohaSim(_NoCalibration, Robot):
     config_class = ViperAlohaSimConfig
     name = "viper_aloha_sim"
+    supports_command_hold = True  # LeRobot 0.7.1's rollout holds the robot while it waits for actions
 
     def __init__(self, config: ViperAlohaSimConfig):
         super().__init__(config)
@@ -127,6 +130,9 @@ class ViperAlohaSim(_NoCalibration, Robot):
             self.success = self.success or bool(success)
         return dict(zip(JOINTS, values.tolist(), strict=True))
 
+    def hold(self) -> None:
+        """Nothing to do: the simulation advances only on `send_action` (as LeRobot's `SimRobot`)."""
+
     def disconnect(self) -> None:
         if self.env is not None:
             self.env.close()
@@ -154,6 +160,7 @@ class ViperMockConfig(RobotConfig):
 class ViperMock(_NoCalibration, Robot):
     config_class = ViperMockConfig
     name = "viper_mock"
+    supports_position_hold = True  # joint_<i>.pos position targets: LeRobot's rollout holds by resending them
 
     def __init__(self, config: ViperMockConfig):
         super().__init__(config)

@@ -16,8 +16,10 @@ observation in Viper's histories at that step (`ViperPolicy.observe(batch, step)
 hold for the steps not sent), plans at that step and serves the first mu (`n_action_steps`)
 actions. The client aligns the chunk to its cursor, so the served chunk's first action is the
 action of the observation's step. A client that sends every step gets the synchronous loop's
-plans. An `invalidate` control (a new task mid-episode) restarts the client's cursor at 0; the
-runner keeps the histories and continues the steps after the last one placed.
+plans. An `invalidate` control (a new task, or the client's hold after its actions ran out) restarts
+the client's cursor at 0; the runner keeps the histories and numbers the next observation by the
+control periods elapsed since the last one placed (from the client's capture times), at least
+one step after it.
 """
 
 from __future__ import annotations
@@ -84,7 +86,7 @@ class ViperRunner:
         self.postprocessor = postprocessor
         self.robot_type = robot_type
         self.language_processors = None
-        spec = viper_chunk_spec(policy.config)
+        spec = policy.chunk_inference_spec()
         expected = set(policy.config.input_features)
         supplied = {f.name for f in features}
         if supplied != expected:
@@ -101,6 +103,8 @@ class ViperRunner:
         self._lock = threading.Lock()
         self._steps: OrderedDict[str, int] = OrderedDict()  # observation id -> robot step (from the worker)
         self._step_offset = 0
+        self._last_capture: tuple[int, float] | None = None  # (step, capture time) of the last placed observation
+        self._resume = False  # the next cursor restarts at 0 (after an invalidation)
         self.placed_steps: list[int] = []  # the steps observations were placed at since the last full reset
         self.planned_steps: list[int] = []
 
@@ -117,6 +121,11 @@ class ViperRunner:
         if cursor is None:
             raise ValueError("Viper needs the robot's step of each observation (`observation_cursor`): connect "
                              "the robot client with --inference.chunk_merge=aligned (the default of mode=chunk).")
+        if self._resume and self._last_capture is not None:
+            last, captured = self._last_capture
+            periods = round((observation.capture_time - captured) / self.capabilities.action_interval)
+            self._step_offset = last + max(1, periods) - cursor
+        self._resume = False
         return self._step_offset + cursor
 
     # ---- the runner interface
@@ -156,6 +165,7 @@ class ViperRunner:
         else:
             self.policy.observe(batch, step=step)
             self.placed_steps.append(step)
+            self._last_capture = (step, observation.capture_time)
         chunk = self.policy.plan(step=step)["action"][:, : self.capabilities.execution_steps]
         self.planned_steps.append(step)
         logger.debug(f"Viper observation {observation.observation_id} placed and planned at step {step}")
@@ -180,10 +190,9 @@ class ViperRunner:
         with self._lock:
             self._steps.clear()
         if not full:
-            last = self.policy._state_history.last_step
-            self._step_offset = 0 if last is None else last + 1
+            self._resume = True
             return
-        self._step_offset = 0
+        self._step_offset, self._last_capture, self._resume = 0, None, False
         self.placed_steps, self.planned_steps = [], []
         self.policy.reset()
         self.preprocessor.reset()

@@ -37,3 +37,16 @@ else:
 print("OK")
 """
     assert "OK" in run([sys.executable, "-c", code]).stdout
+
+
+@pytest.mark.slow
+def test_the_gym_namespace_registers_the_tasks_in_a_bare_interpreter():
+    """What an env worker started by spawn (or lerobot-env-server) does: import the gym id's namespace."""
+    code = """
+import importlib, gymnasium as gym
+importlib.import_module("viper_aloha")
+print(sorted(k for k in gym.registry if k.startswith("viper_aloha/")))
+"""
+    out = run([sys.executable, "-c", code]).stdout
+    assert "['viper_aloha/CubeStorage-v0', 'viper_aloha/Insertion-v0', 'viper_aloha/StackCube-v0', " \
+           "'viper_aloha/TransferCube-v0']" in out

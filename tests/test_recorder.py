@@ -103,9 +103,12 @@ def test_env_config_renders_as_the_recording(recorded):
     assert (plain.render_profile, plain.observation_height, plain.observation_width) == ("fast", 480, 640)
     assert cfg.features["pixels/top"].shape == (48, 64, 3)
     assert cfg.obs_type == "pixels_agent_pos" and "environment_state" not in cfg.features  # camera + joints only
-    (env,) = (e for suite in cfg.create_envs(n_envs=1, use_async_envs=False).values() for e in suite.values())
+    from lerobot.envs.factory import make_env
+
+    (env,) = (e for suite in make_env(cfg, n_envs=1, use_async_envs=False).values() for e in suite.values())
     obs, _ = env.reset(seed=100_000)
-    assert set(obs) == {"pixels", "agent_pos"} and obs["pixels"]["top"].shape == (1, 48, 64, 3)
+    assert set(obs) == {"observation.images.video", "observation.images.top", "observation.state"}
+    assert obs["observation.images.top"].shape == (1, 48, 64, 3)
     env.close()
     with pytest.raises(FileNotFoundError, match="viper_recording.json"):
         make_env_config("viper_aloha", task="StackCube-v0", recording=str(recorded[0].parent))

@@ -72,3 +72,45 @@ def test_robot_actions_are_checked_naming_the_joint():
 def test_mock_robot_config_is_validated(kw, match):
     with pytest.raises(ValueError, match=match):
         ViperMockConfig(**kw)
+
+
+def test_lerobot_rollout_can_hold_both_robots():
+    """LeRobot 0.7.1's rollout holds the robot while it waits for actions (`ThreadSafeRobot.hold`):
+    the simulated ALOHA by a command hold that leaves the simulation where it is (it advances
+    only on send_action), the mock arm by resending its last joint position targets."""
+    from lerobot.rollout.robot_wrapper import ThreadSafeRobot
+
+    sim = ThreadSafeRobot(make_robot_from_config(ViperAlohaSimConfig(image_height=32, image_width=48, max_steps=5)))
+    sim.inner.connect()
+    sim.configure_hold()
+    before = sim.get_observation()
+    sim.hold()
+    assert sim.supports_command_hold and sim.inner.steps == 0
+    np.testing.assert_array_equal(sim.get_observation()["top"], before["top"])
+    sim.inner.disconnect()
+
+    mock = ThreadSafeRobot(make_robot_from_config(ViperMockConfig(n_joints=2, cameras={"front": [16, 24]})))
+    mock.inner.connect()
+    mock.configure_hold()
+    mock.get_observation()
+    mock.send_action({"joint_0.pos": 0.5, "joint_1.pos": -0.25})
+    mock.hold()
+    assert mock.supports_position_hold and mock.inner.position.tolist() == [0.5, -0.25]
+
+
+def test_lerobots_sim_robot_runs_the_viper_aloha_env_with_the_datasets_joint_names():
+    """`--robot.type=sim --robot.env.type=viper_aloha` (LeRobot 0.7.1's sim env as a robot) with
+    this package's env: the recorded datasets' joint names for state and action, the top camera."""
+    from lerobot.envs import EnvConfig
+    from lerobot.robots.sim_robot import SimRobotConfig
+
+    env = EnvConfig.get_choice_class("viper_aloha")(observation_height=32, observation_width=48)
+    robot = make_robot_from_config(SimRobotConfig(env=env))
+    try:
+        robot.connect()
+        obs = robot.get_observation()
+        assert list(robot.action_features) == list(JOINTS) and [k for k in obs if k in JOINTS] == list(JOINTS)
+        assert obs["top"].shape == (32, 48, 3) and robot.descriptor.semantics == "viper_aloha-position-v1"
+        robot.send_action({j: obs[j] for j in JOINTS})
+    finally:
+        robot.disconnect()

@@ -21,7 +21,7 @@ from lerobot.policies import make_pre_post_processors, prepare_observation_for_i
 from lerobot.policies.rtc.action_queue import QueueSnapshot
 from lerobot.remote_inference import ExecutionConfig, ModelConfig, RemoteClient
 from lerobot.robots.utils import make_robot_from_config
-from lerobot.transport import ZenohConfig
+from lerobot.transport import ProtocolError, ZenohConfig
 
 from lerobot_policy_viper.deploy import ViperMockConfig
 from lerobot_policy_viper.deploy.policy_server import ViperServerConfig, load_viper_deployment
@@ -188,6 +188,14 @@ def test_lerobots_remote_client_gets_the_synchronous_plans_over_zenoh(checkpoint
     chunks are the synchronous loop's on the dense sequence that holds the steps not sent."""
     endpoint, log = server
     before = len(planned_steps(log))
+    append = RemoteClient.connect(RemoteInferenceConfig(endpoint=endpoint, deployment="viper", semantics=SEMANTICS,
+                                                        chunk_merge="append"))
+    try:  # a client that merges chunks by appending sends no step numbers: refused, saying how to connect
+        with pytest.raises(ProtocolError, match="chunk_merge=aligned"):
+            append.admit(features=append.capabilities.features, action_feature=append.capabilities.action_feature,
+                         semantics=SEMANTICS, action_interval=0.1, mode="chunk")
+    finally:
+        append.close()
     client = RemoteClient.connect(RemoteInferenceConfig(endpoint=endpoint, deployment="viper", semantics=SEMANTICS))
     try:
         caps = client.capabilities

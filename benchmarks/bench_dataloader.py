@@ -194,6 +194,27 @@ def median_rows(rounds: list[dict]) -> dict:
     return rows
 
 
+def add_shares(group: dict) -> None:
+    """What a batch's reading adds to a training step at num_workers 0, per path: its share of
+    reading plus step in each round (reading and step timed in the same round, as the load on a
+    shared machine moves between rounds), and the median over the rounds. Contention slows a
+    multi-threaded step far more than the one-threaded reading; a one-threaded step slows as the
+    reading does, so the share against it carries over to a quiet machine, and a second thread at
+    most halves that step (`share_bound_two_threads_pct`)."""
+    step = group["step"]
+    for row in group["paths"].values():
+        if "rounds_ms" not in row:
+            continue
+        batches = [group["batch_size"] * ms for ms in row["rounds_ms"]]
+        for field, steps, scale in (("share_of_step_pct", step["rounds_ms"], 1),
+                                    ("share_of_one_thread_step_pct", step["one_thread_rounds_ms"], 1),
+                                    ("share_bound_two_threads_pct", step["one_thread_rounds_ms"], 2)):
+            shares = [100 * b / (s / scale + b) for b, s in zip(batches, steps, strict=True)]
+            row[field] = round(statistics.median(shares), 2)
+            row[field.replace("_pct", "_rounds_pct")] = [round(x, 2) for x in shares]
+        row["ms_per_batch"] = round(statistics.median(batches), 2)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=None, help="a recorded camera dataset (default: a synthetic one)")
@@ -261,20 +282,12 @@ def main():
                     steps_1.append(step_ms(root, delta, config, batch_size, args.step_steps, threads=1))
                     print(name, i, "step_ms", round(steps[-1], 1), "one thread", round(steps_1[-1], 1), flush=True)
             result[name]["paths"] = median_rows(rounds)
-            if steps:  # what a batch's reading adds to a training step at num_workers 0, per path
-                step, step_1 = statistics.median(steps), statistics.median(steps_1)
-                result[name]["step"] = {"ms": round(step, 1), "rounds_ms": [round(x, 1) for x in steps],
-                                        "threads": torch.get_num_threads(), "one_thread_ms": round(step_1, 1),
+            if steps:
+                result[name]["step"] = {"ms": round(statistics.median(steps), 1), "rounds_ms": [round(x, 1) for x in steps],
+                                        "threads": torch.get_num_threads(),
+                                        "one_thread_ms": round(statistics.median(steps_1), 1),
                                         "one_thread_rounds_ms": [round(x, 1) for x in steps_1]}
-                for row in result[name]["paths"].values():
-                    if "ms_per_sample" in row:
-                        batch = batch_size * row["ms_per_sample"]
-                        row["ms_per_batch"] = round(batch, 2)
-                        row["share_of_step_pct"] = round(100 * batch / (step + batch), 2)
-                        # Contention slows a multi-threaded step more than the one-threaded reading; a
-                        # one-threaded step slows as the reading does, and two threads at most halve it.
-                        row["share_of_one_thread_step_pct"] = round(100 * batch / (step_1 + batch), 2)
-                        row["share_bound_two_threads_pct"] = round(100 * batch / (step_1 / 2 + batch), 2)
+                add_shares(result[name])
     window_cache.install()
     frame_cache.install()
     result["shared_with"] = {"before": before, "after": shared_with()}

@@ -6,7 +6,7 @@ each with no loader workers and with two, run after one another in one invocatio
 they compare as ratios on the same machine state.
 
     .venv/bin/python benchmarks/bench_demo_train.py --data outputs/demo/data/TransferCube-v0 \\
-        [--config configs/viper_cpu_state.json] [--steps 150] [--repeats 1] [--workers 0 2] [--note "..."] [--out F]
+        [--config configs/viper_cpu_state.json] [--steps 150] [--log-freq 25] [--repeats 1] [--workers 0 2] [--note "..."] [--out F]
 
 Per run: LeRobot's own per-step meters from its log lines (`updt_s`: forward, backward and optimizer;
 `data_s`: waiting for the next batch), averaged over the logged windows after the first, and the
@@ -30,7 +30,19 @@ import tempfile
 import time
 from pathlib import Path
 
-from lerobot_policy_viper.bench.runner import logged_meters
+import re
+
+# LeRobot 0.7's log line: "... data_s:0.012 prep_s:0.001 updt_s:1.234 step_s:1.250 ..." (any order).
+METER = {name: re.compile(rb"\b" + name.encode() + rb":([0-9.]+)") for name in ("data_s", "prep_s", "updt_s")}
+
+
+def logged_meters(output: bytes) -> list[tuple[float, float, float]]:
+    """(updt_s, data_s, prep_s) of every log window of a lerobot-train's output after the first
+    (warm-up); prep_s (the preprocessor) is 0 where LeRobot does not log it."""
+    lines = [line for line in output.splitlines() if METER["updt_s"].search(line) and METER["data_s"].search(line)]
+    found = [tuple(float(m.group(1)) if (m := METER[k].search(line)) else 0.0 for k in ("updt_s", "data_s", "prep_s"))
+             for line in lines]
+    return found[1:]
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -63,7 +75,8 @@ def train(config: Path, data: Path, steps: int, cache: bool, workers: int, log_f
     meters = logged_meters(proc.stdout + proc.stderr)
     if not meters:
         sys.exit("no updt_s/data_s lines in lerobot-train's output: raise --steps")
-    updt, data_s = statistics.mean(m[0] for m in meters), statistics.mean(m[1] for m in meters)
+    updt, data_s, prep_s = (statistics.mean(m[i] for m in meters) for i in range(3))
+    updt += prep_s  # the preprocessor (normalisation) is part of the step, not of reading data
     return {"window_cache": cache, "num_workers": workers, "steps": steps, "updt_s": round(updt, 3),
             "data_s": round(data_s, 4), "step_s": round(updt + data_s, 3), "wall_s": round(wall, 1)}
 
@@ -91,6 +104,7 @@ def main() -> None:
     ap.add_argument("--data", type=Path, required=True, help="a recorded dataset (LeRobotDataset root)")
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--repeats", type=int, default=1, help="rounds of runs (order alternates)")
+    ap.add_argument("--log-freq", type=int, default=25, help="lerobot-train's log window (meters after the first)")
     ap.add_argument("--config", type=Path, default=CONFIG, help="a lerobot-train config (default: the demo's)")
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 2], help="loader worker counts to run")
     ap.add_argument("--no-reader", action="store_true", help="skip LeRobot's own reader (the cache only)")
@@ -108,7 +122,7 @@ def main() -> None:
     runs, before = [], shared_with()
     for i in range(args.repeats):
         for cache, workers in (configs if i % 2 == 0 else configs[::-1]):
-            runs.append(train(args.config.resolve(), args.data, args.steps, cache, workers))
+            runs.append(train(args.config.resolve(), args.data, args.steps, cache, workers, args.log_freq))
             print(runs[-1], flush=True)
     summary = {"command": "benchmarks/bench_demo_train.py " + " ".join(sys.argv[1:]).replace(str(ROOT) + "/", ""),
                "config": str(args.config.resolve().relative_to(ROOT)), "note": args.note, "machine": machine(), "commit": commit(),

@@ -1,27 +1,24 @@
-"""What one Viper sample costs the data loader, per read path, in one run: LeRobot's own (batched)
-reader and video decoder against the plugin's window and frame caches.
+"""What one Viper sample costs LeRobot's data loader, per read path, in one run, and what a
+batch's reading adds to a training step.
 
 Windows (`--state-data`, a state-only recording; the windows of `--state-config`'s Viper, the
-demo's state preset by default): "lerobot" (LeRobot's reader as it is: a DataLoader batch is one
-`__getitems__`, one column-pruned Arrow read per key for the whole batch) and "window_cache" (the
-plugin's in-memory columns, built before the clock starts). Camera (`--data`, a video recording;
-the windows of `--camera-config`'s Viper, 10 camera frames per sample): "pyav" and "torchcodec"
-(LeRobot's own decoding with that backend; torchcodec needs system FFmpeg libraries and is
-reported as unavailable where it cannot load), "frame_cache_cold" (the plugin's frame cache from
-an empty folder: every episode decoded once on first use, included in the time) and
-"frame_cache" (the same files, warm). The caches are off on every other path (LeRobot as is);
-each cache path is skipped, with the reason, where the cache does not install on the installed
-LeRobot. Windows come from LeRobot's own resolver (`lerobot.datasets.factory.resolve_delta_timestamps`).
-One DataLoader process (`--num-workers 0`), batches of each config's `batch_size` (state 32,
-camera 16; `--batch-size` overrides), random samples with a fixed seed, uint8 frames; `--repeats`
-rounds, the order of the paths alternating, the median reported. Each round also times
-`--step-steps` training steps of the config's model on one batch (preprocessor, forward, backward,
-clipping, optimizer; no reading), so that each path's `share_of_step_pct` (a batch's reading
-against reading plus step, as at `num_workers` 0) compares within the run. The step is timed with
-torch's threads and with one: on a machine shared with other work, a multi-threaded step slows far
-more than the one-threaded reading, so the share against the one-thread step, and its bound for a
-two-thread step (`share_bound_two_threads_pct`: a second thread at most halves the step), are
-what carries over to an uncontended machine.
+demo's state preset by default): "lerobot" (LeRobot's reader: a DataLoader batch is one
+`__getitems__`, one column-pruned Arrow read per key for the whole batch). Camera (`--data`, a
+video recording; the windows of `--camera-config`'s Viper, 10 camera frames per sample): "pyav"
+and "torchcodec" (LeRobot's decoding with that backend; torchcodec, LeRobot's default, needs
+system FFmpeg libraries and is reported as unavailable where it cannot load). Windows come from
+LeRobot's own resolver (`lerobot.datasets.factory.resolve_delta_timestamps`). One DataLoader
+process (`--num-workers 0`), batches of each config's `batch_size` (state 32, camera 16;
+`--batch-size` overrides), random samples with a fixed seed, uint8 frames; `--repeats` rounds, the
+order of the paths alternating, the median reported. Each round also times `--step-steps`
+training steps of the config's model on one batch (preprocessor, forward, backward, clipping,
+optimizer; no reading), with torch's threads and with one, for each path's share of a step
+(`add_shares`).
+
+The plugin's window cache (in-memory columns) and frame cache (each episode decoded once into a
+memory-mapped file) were measured against LeRobot 0.7.1 with this script at commit 10e6264 (shares
+per round recomputed at d758587; `benchmarks/results/dataloader/caches_0.7.1_2026-12-24.json`)
+and removed: neither saved more than a few percent of a step.
 
     .venv/bin/python benchmarks/bench_dataloader.py [--state-data <state recording>] [--data <camera recording>] \\
         [--samples 640] [--camera-samples 192] [--repeats 3] [--paths ...] [--note "..."] [--out F]
@@ -46,15 +43,14 @@ import torch
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_policy_viper import frame_cache, window_cache
 from lerobot_policy_viper.bench.machine import machine
 from lerobot_policy_viper.bench.runner import commit
 from lerobot_policy_viper.configuration_viper import ViperConfig
 from lerobot_policy_viper.testing import TOP_CAMERA, make_synthetic_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
-WINDOW_PATHS = ("lerobot", "window_cache")
-CAMERA_PATHS = ("pyav", "torchcodec", "frame_cache_cold", "frame_cache")
+WINDOW_PATHS = ("lerobot",)
+CAMERA_PATHS = ("pyav", "torchcodec")
 PATHS = WINDOW_PATHS + CAMERA_PATHS
 
 
@@ -81,13 +77,10 @@ def viper_config(path: Path) -> ViperConfig:
     return ViperConfig(**policy)
 
 
-def ms_per_sample(root, delta, n_samples: int, batch_size: int, num_workers: int, backend: str,
-                  warm=None) -> tuple[float, float]:
+def ms_per_sample(root, delta, n_samples: int, batch_size: int, num_workers: int, backend: str) -> tuple[float, float]:
     """(ms per sample, camera frames per sample) of `n_samples` random samples, batched."""
     ds = LeRobotDataset(repo_id="local/bench", root=root, delta_timestamps=delta, return_uint8=True,
                         video_backend=backend)
-    if warm is not None:
-        warm(ds)
     sampler = torch.utils.data.RandomSampler(ds, num_samples=n_samples, generator=torch.Generator().manual_seed(0))
     loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=num_workers)
     frames = 0
@@ -129,49 +122,17 @@ def step_ms(root, delta, config: Path, batch_size: int, n_steps: int, threads: i
     return statistics.median(times[1:])
 
 
-def build_columns(ds) -> None:
-    """The window cache's columns, built once per dataset: not what is timed."""
-    for key in ds.meta.features:
-        window_cache.columns_of(ds.reader).column(key)
-
-
-def build_frames(ds) -> None:
-    """Every episode's frame file (the warm path times reads of existing files only)."""
-    for ep in range(ds.meta.total_episodes):
-        for key in ds.meta.video_keys:
-            frame_cache.frames_of(ds.reader).frames(key, ep)
-
-
 def measure(path: str, root: Path, delta: dict, args, n_samples: int, batch_size: int) -> dict:
-    """One timed pass of `path`, the caches installed only where the path names one."""
+    """One timed pass of `path`."""
     if path == "torchcodec" and not torchcodec_loads():
         return {"unavailable": "torchcodec cannot load here (no system FFmpeg libraries it was built for)"}
-    window_cache.uninstall()
-    frame_cache.uninstall()
-    warm, backend = None, "torchcodec" if path == "torchcodec" else "pyav"
-    try:
-        if path == "window_cache":
-            if not window_cache.install():
-                return {"unavailable": f"window cache does not install: {window_cache.unsupported_reason()}"}
-            warm = build_columns
-        elif path.startswith("frame_cache"):
-            if not frame_cache.install():
-                return {"unavailable": f"frame cache does not install: {frame_cache.unsupported_reason()}"}
-            backend = args.frame_cache_backend
-            if path == "frame_cache_cold":
-                shutil.rmtree(frame_cache.cache_dir_for(root), ignore_errors=True)
-            else:
-                warm = build_frames
-        ms, frames = ms_per_sample(root, delta, n_samples, batch_size, args.num_workers, backend, warm)
-    finally:
-        window_cache.uninstall()
-        frame_cache.uninstall()
-    return {"ms_per_sample": round(ms, 3), "camera_frames_per_sample": frames}
+    backend = "pyav" if path == "pyav" else "torchcodec" if torchcodec_loads() else "pyav"
+    ms, frames = ms_per_sample(root, delta, n_samples, batch_size, args.num_workers, backend)
+    return {"ms_per_sample": round(ms, 3), "camera_frames_per_sample": frames, **({"backend": backend} if frames else {})}
 
 
 def dataset(data: Path | None, tmp: Path, name: str, image_size) -> tuple[Path, object]:
-    """A copy of `data` (so that the cold frame cache starts from nothing and the dataset stays
-    untouched), or a synthetic dataset; (root, meta)."""
+    """A copy of `data` (the dataset stays untouched), or a synthetic dataset; (root, meta)."""
     root = tmp / name
     if data is None:
         return root, make_synthetic_dataset(root, repo_id="local/bench", n_episodes=2, length=200,
@@ -230,8 +191,6 @@ def main():
     ap.add_argument("--height", type=int, default=96)
     ap.add_argument("--width", type=int, default=128)
     ap.add_argument("--num-workers", type=int, default=0)
-    ap.add_argument("--frame-cache-backend", default="torchcodec" if torchcodec_loads() else "pyav",
-                    help="the decoder that fills the frame cache (default: LeRobot's default where it loads)")
     ap.add_argument("--paths", nargs="+", default=list(PATHS), choices=PATHS)
     ap.add_argument("--note", default="", help="what else shared the machine (recorded beside `shared_with`)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "dataloader" / "decoding.json")
@@ -245,7 +204,6 @@ def main():
               "machine": machine(), "commit": commit(), "note": args.note,
               "num_workers": args.num_workers, "repeats": args.repeats}
     with tempfile.TemporaryDirectory() as tmp:
-        os.environ[frame_cache.ENV_DIR] = str(Path(tmp) / "frames")  # the run's frame files go with it
         groups = []
         window_paths = [p for p in args.paths if p in WINDOW_PATHS]
         camera_paths = [p for p in args.paths if p in CAMERA_PATHS]
@@ -264,7 +222,6 @@ def main():
             result["camera"] = {"config": str(args.camera_config.resolve().relative_to(ROOT)),
                                 "image": list(meta.features[TOP_CAMERA]["shape"][:2]), "episodes": meta.total_episodes,
                                 "frames": meta.total_frames, "samples": args.camera_samples,
-                                "frame_cache_backend": args.frame_cache_backend,
                                 "window_lengths": {k: len(v) for k, v in delta.items()}}
             groups.append(("camera", camera_paths, root, delta, args.camera_samples, args.camera_config))
         for name, paths, root, delta, n, config in groups:
@@ -288,8 +245,6 @@ def main():
                                         "one_thread_ms": round(statistics.median(steps_1), 1),
                                         "one_thread_rounds_ms": [round(x, 1) for x in steps_1]}
                 add_shares(result[name])
-    window_cache.install()
-    frame_cache.install()
     result["shared_with"] = {"before": before, "after": shared_with()}
     print(json.dumps({k: result[k]["paths"] for k in ("windows", "camera") if k in result}))
     args.out.parent.mkdir(parents=True, exist_ok=True)

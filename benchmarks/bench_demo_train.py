@@ -1,23 +1,24 @@
 """What data loading costs the demo's training (`make demo`: configs/viper_cpu_state.json, the real
-lerobot-train, or any `--config`): the plugin's window and frame caches (where installed: each
-installs only where the installed LeRobot reads the way it implements) against LeRobot's own
-(batched) reader and decoder (`LEROBOT_POLICY_VIPER_WINDOW_CACHE=0`, `LEROBOT_POLICY_VIPER_FRAME_CACHE=0`),
-each with no loader workers and with two, run after one another in one invocation, the order alternating between repeats, so that
-they compare as ratios on the same machine state.
+lerobot-train, or any `--config`) with LeRobot's own (batched) reader and decoder, with no loader
+workers and with two, run after one another in one invocation, the order alternating between
+repeats, so that they compare as ratios on the same machine state.
 
     .venv/bin/python benchmarks/bench_demo_train.py --data outputs/demo/data/TransferCube-v0 \\
         [--config configs/viper_cpu_state.json] [--steps 150] [--log-freq 25] [--repeats 1] [--workers 0 2] [--note "..."] [--out F]
 
-Per run: LeRobot's own per-step meters from its log lines (`updt_s`: forward, backward and optimizer;
-`data_s`: waiting for the next batch), averaged over the logged windows after the first, and the
-wall-clock of the whole command (start-up included). LeRobot's `data_s` hides what loader workers
-cost, because they run beside the training step on the same cores and slow it instead: so the
-data share of a step at W workers is measured as 1 - updt_s(0 workers) / step_s(W), the part of a
-step that a step without any concurrent loading would not spend (`data_share_pct`). Needs a
-recorded dataset of the config's inputs (`make demo`, or `viper-record --task TransferCube-v0
---episodes 50 [--image-size 96x128]`). With no workers, `data_s` is the whole data cost of a step
-and `data_s_share_pct` = data_s / step_s says so directly. The result records the load average and
-the busiest other processes before and after (`shared_with`): other work on the cores moves both.
+Per run: LeRobot's own per-step meters from its log lines (`updt_s`: forward, backward and
+optimizer, plus `prep_s`, the preprocessor; `data_s`: waiting for the next batch), averaged over
+the logged windows after the first, and the wall-clock of the whole command (start-up included).
+With no workers, `data_s` is the whole data cost of a step (`data_s_share_pct` = data_s / step_s).
+LeRobot's `data_s` hides what loader workers cost, because they run beside the training step on
+the same cores and slow it instead: so the data share of a step at W workers is measured as
+1 - updt_s(0 workers) / step_s(W), the part of a step that a step without any concurrent loading
+would not spend (`data_share_pct`). Needs a recorded dataset of the config's inputs (`make demo`,
+or `viper-record --task TransferCube-v0 --episodes 50 [--image-size 96x128]`). The result records
+the load average and the busiest other processes before and after (`shared_with`): other work on
+the cores moves every figure. (The plugin's window and frame caches, measured with this script's
+cache switch at commits d758587 and b586552, `benchmarks/results/demo_train/window_cache_0.7.1_2026-12-24*.json`,
+are gone: with LeRobot 0.7.1's batched reads they saved under 5% of a state-preset step.)
 """
 
 import argparse
@@ -57,12 +58,9 @@ def shared_with() -> dict:
     return {"loadavg": [round(x, 2) for x in os.getloadavg()], "busiest": busy}
 
 
-def train(config: Path, data: Path, steps: int, cache: bool, workers: int, log_freq: int = 25) -> dict:
-    """One lerobot-train run of `config` with `workers` loader workers, the plugin's window and
-    frame caches on or off; its meters and wall-clock."""
-    switch = "1" if cache else "0"
-    env = {**os.environ, "LEROBOT_POLICY_VIPER_WINDOW_CACHE": switch, "LEROBOT_POLICY_VIPER_FRAME_CACHE": switch,
-           "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
+def train(config: Path, data: Path, steps: int, workers: int, log_freq: int = 25) -> dict:
+    """One lerobot-train run of `config` with `workers` loader workers; its meters and wall-clock."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [str(BIN / "lerobot-train"), f"--config_path={config}", f"--dataset.root={data}",
                f"--output_dir={Path(tmp) / 'train'}", "--policy.device=cpu", f"--steps={steps}",
@@ -77,25 +75,22 @@ def train(config: Path, data: Path, steps: int, cache: bool, workers: int, log_f
         sys.exit("no updt_s/data_s lines in lerobot-train's output: raise --steps")
     updt, data_s, prep_s = (statistics.mean(m[i] for m in meters) for i in range(3))
     updt += prep_s  # the preprocessor (normalisation) is part of the step, not of reading data
-    return {"window_cache": cache, "num_workers": workers, "steps": steps, "updt_s": round(updt, 3),
+    return {"num_workers": workers, "steps": steps, "updt_s": round(updt, 3),
             "data_s": round(data_s, 4), "step_s": round(updt + data_s, 3), "wall_s": round(wall, 1)}
 
 
 def summarise(runs: list[dict]) -> dict:
-    """Per (cache, workers): mean meters, and the data share of a step against the uncontended
-    update (the same cache's runs with no workers)."""
+    """Per worker count: mean meters, and the data share of a step against the uncontended update
+    (the runs with no workers)."""
     rows = {}
-    for cache in (True, False):
-        base = [r["updt_s"] for r in runs if r["window_cache"] is cache and r["num_workers"] == 0]
-        for workers in sorted({r["num_workers"] for r in runs}):
-            same = [r for r in runs if r["window_cache"] is cache and r["num_workers"] == workers]
-            if not same:
-                continue
-            row = {k: round(statistics.mean(r[k] for r in same), 4) for k in ("updt_s", "data_s", "step_s", "wall_s")}
-            row["data_s_share_pct"] = round(100 * row["data_s"] / row["step_s"], 1)
-            if base:
-                row["data_share_pct"] = round(100 * (1 - statistics.mean(base) / row["step_s"]), 1)
-            rows[f"{'cache' if cache else 'lerobot_reader'}/workers{workers}"] = row
+    base = [r["updt_s"] for r in runs if r["num_workers"] == 0]
+    for workers in sorted({r["num_workers"] for r in runs}):
+        same = [r for r in runs if r["num_workers"] == workers]
+        row = {k: round(statistics.mean(r[k] for r in same), 4) for k in ("updt_s", "data_s", "step_s", "wall_s")}
+        row["data_s_share_pct"] = round(100 * row["data_s"] / row["step_s"], 1)
+        if base:
+            row["data_share_pct"] = round(100 * (1 - statistics.mean(base) / row["step_s"]), 1)
+        rows[f"workers{workers}"] = row
     return rows
 
 
@@ -107,7 +102,6 @@ def main() -> None:
     ap.add_argument("--log-freq", type=int, default=25, help="lerobot-train's log window (meters after the first)")
     ap.add_argument("--config", type=Path, default=CONFIG, help="a lerobot-train config (default: the demo's)")
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 2], help="loader worker counts to run")
-    ap.add_argument("--no-reader", action="store_true", help="skip LeRobot's own reader (the cache only)")
     ap.add_argument("--note", default="nothing else running", help="what else shared the machine (recorded)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "demo_train" / "data_share.json")
     args = ap.parse_args()
@@ -118,11 +112,10 @@ def main() -> None:
     from lerobot_policy_viper.bench.machine import machine
     from lerobot_policy_viper.bench.runner import commit
 
-    configs = [(cache, w) for cache in ((True,) if args.no_reader else (True, False)) for w in args.workers]
     runs, before = [], shared_with()
     for i in range(args.repeats):
-        for cache, workers in (configs if i % 2 == 0 else configs[::-1]):
-            runs.append(train(args.config.resolve(), args.data, args.steps, cache, workers, args.log_freq))
+        for workers in (args.workers if i % 2 == 0 else args.workers[::-1]):
+            runs.append(train(args.config.resolve(), args.data, args.steps, workers, args.log_freq))
             print(runs[-1], flush=True)
     summary = {"command": "benchmarks/bench_demo_train.py " + " ".join(sys.argv[1:]).replace(str(ROOT) + "/", ""),
                "config": str(args.config.resolve().relative_to(ROOT)), "note": args.note, "machine": machine(), "commit": commit(),

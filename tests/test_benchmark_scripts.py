@@ -84,15 +84,16 @@ def test_gpu_paper_preset_exits_clearly_without_a_card(tmp_path):
 
 def test_bench_demo_train_measures_the_data_share_against_the_uncontended_update():
     """LeRobot's data_s cannot see workers that slow the step beside it: the share is the part of
-    a step with workers that the same cache's update without workers does not spend."""
+    a step with workers that the update without workers does not spend; without workers, data_s
+    is the whole data cost."""
     summarise = load("bench_demo_train").summarise
-    runs = [{"window_cache": True, "num_workers": 0, "updt_s": 1.5, "data_s": 0.03, "step_s": 1.53, "wall_s": 100},
-            {"window_cache": True, "num_workers": 2, "updt_s": 1.64, "data_s": 0.01, "step_s": 1.65, "wall_s": 110},
-            {"window_cache": False, "num_workers": 2, "updt_s": 2.2, "data_s": 0.01, "step_s": 2.21, "wall_s": 150}]
+    runs = [{"num_workers": 0, "updt_s": 1.5, "data_s": 0.03, "step_s": 1.53, "wall_s": 100},
+            {"num_workers": 2, "updt_s": 1.64, "data_s": 0.01, "step_s": 1.65, "wall_s": 110}]
     rows = summarise(runs)
-    assert rows["cache/workers0"]["data_share_pct"] == round(100 * (1 - 1.5 / 1.53), 1)
-    assert rows["cache/workers2"]["data_share_pct"] == round(100 * (1 - 1.5 / 1.65), 1) == 9.1
-    assert "data_share_pct" not in rows["lerobot_reader/workers2"]  # no run without workers to measure against
+    assert rows["workers0"]["data_share_pct"] == round(100 * (1 - 1.5 / 1.53), 1)
+    assert rows["workers0"]["data_s_share_pct"] == round(100 * 0.03 / 1.53, 1)
+    assert rows["workers2"]["data_share_pct"] == round(100 * (1 - 1.5 / 1.65), 1) == 9.1
+    assert "data_share_pct" not in summarise(runs[1:])["workers2"]  # no run without workers to measure against
 
 
 @pytest.mark.parametrize("script, args, message", [

@@ -46,7 +46,7 @@ def test_bench_dataloader_on_a_recorded_dataset(tmp_path):
     data, out = tmp_path / "data", tmp_path / "decoding.json"  # one recorded episode, video storage
     run([BIN / "viper-record", "--task", "TransferCube-v0", "--episodes", "1", "--image-size", "48x64", "--root", data])
     run(script("bench_dataloader", "--data", data, "--camera-samples", "2", "--repeats", "1", "--step-steps", "0",
-               "--paths", "pyav", "frame_cache", "--note", "smoke test", "--out", out), timeout=900)
+               "--paths", "pyav", "torchcodec", "--note", "smoke test", "--out", out), timeout=900)
     result = written(out)
     assert "machine" in result and "shared_with" in result
     assert result["camera"]["paths"]["pyav"]["camera_frames_per_sample"] == 10

@@ -1,12 +1,9 @@
 """Shared fixtures (helpers are in helpers.py)."""
 
 import os
-import tempfile
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
-# The frame cache's files of the tests' datasets (and their subprocesses'), not in the user's cache.
-os.environ.setdefault("LEROBOT_POLICY_VIPER_FRAME_CACHE_DIR", tempfile.mkdtemp(prefix="viper_test_frames_"))
 # `make test` runs the suite in pytest-xdist worker processes (one per core): each worker and the
 # command lines it starts then use one torch thread, so the workers do not oversubscribe the cores.
 PARALLEL = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1

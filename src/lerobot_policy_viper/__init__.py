@@ -7,7 +7,7 @@ is patched: docs/machines_and_data_loading.md says what data loading costs). It 
 task suite (`tasks`): gym ids `viper_aloha/<Task>-v0` and `--env.type=viper_aloha`, and two
 hardware-free robots for LeRobot's robot paths (`--robot.type=viper_aloha_sim|viper_mock`); the
 simulator (MuJoCo) loads only when an env is configured or created.
-Viper behind LeRobot's async policy server: `viper-policy-server` (`deploy.policy_server`).
+Viper behind LeRobot 0.7.1's remote inference (Zenoh): `viper-policy-server` (`deploy.policy_server`).
 """
 
 from .configuration_viper import ViperConfig

@@ -233,7 +233,7 @@ def state_track_batch(policy, batch):
     g = torch.Generator().manual_seed(2)
     b = batch[OBS_STATE].shape[0]
     if isinstance(policy, ViperPolicy):
-        t = len(policy.config.state_observation_delta_indices)
+        t = len(policy.config.extero_delta_indices)  # the environment state at the exteroceptive frames
         batch[OBS_ENV_STATE] = torch.randn(b, t, ENV_DIM, generator=g)
         batch[f"{OBS_ENV_STATE}_is_pad"] = torch.zeros(b, t, dtype=torch.bool)
     else:

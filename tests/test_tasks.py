@@ -207,7 +207,7 @@ def test_env_pickles_with_its_state_and_runs_in_async_vector_env():
 @pytest.mark.slow
 def test_lerobot_async_vector_env():
     """LeRobot 0.7.1's default: every env in a fresh forkserver worker, which imports only the gym
-    id's namespace for an unregistered id; ours are registered there by the forkserver's preload."""
+    id's namespace for an unregistered id: `viper_aloha`, the package that registers ours."""
     cfg = make_env_config("viper_aloha", task="TransferCube-v0", obs_type="state", video_height=24, video_width=32)
     assert EvalConfig().use_async_envs  # what lerobot-eval runs by default
     vec = make_env(cfg, n_envs=2, use_async_envs=True)["TransferCube-v0"][0]

@@ -20,6 +20,7 @@ INDEX = RESULTS / "README.md"
 SCRIPTS = {  # folder -> the script (or command) that writes it
     "async_sim": "benchmarks/async_sim.py",
     "bench": "viper-bench (src/lerobot_policy_viper/bench)",
+    "bench_0.7.1": "viper-bench (src/lerobot_policy_viper/bench): cells rerun on LeRobot 0.7.1",
     "camera_curve": "benchmarks/camera_curve.py",
     "camera_diagnosis": "benchmarks/diagnose_camera.py",
     "camera_step": "benchmarks/bench_camera_step.py",

@@ -416,7 +416,7 @@ class ViperConfig(PreTrainedConfig):
     def observation_delta_indices(self) -> list[int]:
         # LeRobot gives `state_observation_delta_indices` to `observation.state` and this list to
         # every other `observation.*` key: the cameras and the environment state, whichever the
-        # dataset has. (An `extero_delta_indices` would make LeRobot refuse a dataset
+        # dataset has. (An `image_observation_delta_indices` would make LeRobot refuse a dataset
         # without a camera, and the policy's features are unknown when the dataset is built.)
         return self.extero_delta_indices
 
